@@ -378,6 +378,19 @@ class RobotAgent:
     ) -> None:
         self.config = config
         self._lock = lock if lock is not None else DirectoryLock(config.spool_dir)
+        try:
+            self._setup(config, client, lab_config, rng)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _setup(
+        self,
+        config: AgentConfig,
+        client: RobotClient | None,
+        lab_config: LabConfig | None,
+        rng: np.random.Generator | None,
+    ) -> None:
         self.client = client if client is not None else RobotClient(config.server, config.token)
         self.model = RobotModel.from_urdf() if config.urdf is None else RobotModel.from_urdf(config.urdf)
         self.spool = Spool(config.spool_dir, max_bytes=config.spool_max_bytes)
@@ -465,6 +478,7 @@ class RobotAgent:
                 )
             if self.state.robot not in (None, me.name):
                 logger.warning("agent.robot_changed", extra={"was": self.state.robot, "now": me.name})
+                self._set_current(None)  # the saved version is the other robot's
             self.state.robot = me.name
             self.report.robot = me.name
             self._save_state()

@@ -331,7 +331,7 @@ class AutoRefiner:
         from server.models import Job, Stroke
         from server.refine import KIND, request_refinement
 
-        with self.database.transaction() as session:
+        with self.database.reading() as session:  # most ticks only look: no write lock taken
             robot = accounts.robot_by_name(session, ROBOT)
             base = versions.published(session, robot.id)
             if base is None:
@@ -339,26 +339,26 @@ class AutoRefiner:
             busy = session.scalar(
                 sa.select(sa.func.count()).where(Job.kind == KIND, Job.status.in_(("queued", "running")))
             )
-            if busy:
-                return None
             scored = int(
                 session.scalar(
                     sa.select(sa.func.count()).where(Stroke.primitive_version_id == base.id, Stroke.score_count > 0)
                 )
                 or 0
             )
-            due = self._next_at.get(base.id, self.every)
-            if scored < due:
-                return None
+            base_id, base_version = base.id, base.version
+        if busy or scored < self._next_at.get(base_id, self.every):
+            return None
+        with self.database.transaction() as session:
             job = request_refinement(
                 session,
-                RefineRequest(base_version_id=base.id, beta=self.beta),
+                RefineRequest(base_version_id=base_id, beta=self.beta),
                 actor=Actor.system("demo"),
                 settings=self.settings,
             )
-            self._next_at[base.id] = scored + self.every
-            _say(f"asked for a refinement of version {base.version} from its {scored} scored strokes (job {job.id})")
-            return int(job.id)
+            job_id = int(job.id)
+        self._next_at[base_id] = scored + self.every
+        _say(f"asked for a refinement of version {base_version} from its {scored} scored strokes (job {job_id})")
+        return job_id
 
 
 # --- the command -------------------------------------------------------------------------------------------------

@@ -136,11 +136,12 @@ def test_the_robot_and_the_server_close_the_loop_across_a_server_restart(
     assert operator.post(f"/primitives/{candidate}/approve").status_code == 200
     assert operator.post(f"/primitives/{candidate}/publish").status_code == 200
 
-    # The robot adopts it on its next pull and plays with it.
+    # The robot adopts it on its next pull and plays with it (a stroke the controller aborts is refused by the
+    # server as unsegmentable and kept in the robot's rejected/ directory; either way it was played with it).
     def played_with_candidate() -> bool:
-        return count(database, "strokes", f"WHERE primitive_version_id = {candidate}") >= 1
+        return any(e["event"] == "ball.played" and e["version_id"] == candidate for e in log_events(agent))
 
-    wait_for(played_with_candidate, "a stroke played with the refined version", timeout=120)
+    wait_for(played_with_candidate, "a ball played with the refined version", timeout=120)
     adoptions = [event for event in log_events(agent) if event["event"] == "primitive.adopted"]
     assert [event["version_id"] for event in adoptions] == [base, candidate]
     assert agent.stop() == 0
