@@ -46,10 +46,6 @@ large_budget = pytest.mark.skipif(not LARGE_BUDGET, reason="large fuzz budget: r
 """Skips a test unless the large fuzz budget is asked for (mark it ``fuzz`` as well, so ``make fuzz`` selects it)."""
 
 
-def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", "fuzz: a large-budget fuzz run (make fuzz, COURTSIDE_FUZZ_BUDGET=large)")
-
-
 def budget(small: T, large: T) -> T:
     """``large`` under ``COURTSIDE_FUZZ_BUDGET=large``, else ``small``."""
     return large if LARGE_BUDGET else small
@@ -326,3 +322,12 @@ def private_postgres() -> Iterator[PrivatePostgres]:
         yield server
     finally:
         server.destroy()
+
+
+@pytest.fixture(scope="module")
+def prepared_sqlite_module(
+    tmp_path_factory: pytest.TempPathFactory, hardening_templates: Templates
+) -> Iterator[Prepared]:
+    """A prepared SQLite database shared by the tests of one module (for what does not depend on the engine)."""
+    with copied_sqlite(hardening_templates, tmp_path_factory.mktemp("prepared-sqlite-only")) as made:
+        yield made

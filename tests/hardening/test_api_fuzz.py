@@ -223,8 +223,16 @@ def _site(prepared: Prepared, tmp: Path) -> Iterator[FuzzSite]:
         server.stop()
 
 
+@pytest.fixture
+def sqlite_fuzz_site(tmp_path: Path, hardening_templates: Templates) -> Iterator[FuzzSite]:
+    """A server process on SQLite (the normal run's budget has room for one engine)."""
+    with copied_sqlite(hardening_templates, tmp_path) as prepared:
+        yield from _site(prepared, tmp_path)
+
+
 @pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
 def fuzz_site(request: pytest.FixtureRequest, tmp_path: Path, hardening_templates: Templates) -> Iterator[FuzzSite]:
+    """A server process on each engine."""
     if request.param == "sqlite":
         with copied_sqlite(hardening_templates, tmp_path) as prepared:
             yield from _site(prepared, tmp_path)
@@ -246,19 +254,19 @@ def _report(findings: Findings, server: ServerProcess) -> str:
 
 
 def test_every_operation_answers_every_caller_with_a_documented_status_and_a_problem_for_errors(
-    fuzz_site: FuzzSite,
+    sqlite_fuzz_site: FuzzSite,
 ) -> None:
-    findings = fuzz(
-        fuzz_site.prepared, fuzz_site.server, allowed=ALLOWED_EXAMPLES, refused=REFUSED_EXAMPLES, everyone=False
-    )
-    assert not findings.failures, _report(findings, fuzz_site.server)
-    assert fuzz_site.server.events("request.failed") == []
+    site = sqlite_fuzz_site
+    findings = fuzz(site.prepared, site.server, allowed=ALLOWED_EXAMPLES, refused=REFUSED_EXAMPLES, everyone=False)
+    assert not findings.failures, _report(findings, site.server)
+    assert site.server.events("request.failed") == []
     assert findings.requests > 300
 
 
 @pytest.mark.fuzz
 @large_budget
 def test_a_large_fuzz_run_finds_nothing_either(fuzz_site: FuzzSite) -> None:
+    """Every admitted principal with the full budget, both generation modes, on each engine."""
     findings = fuzz(fuzz_site.prepared, fuzz_site.server, allowed=budget(0, 200), refused=budget(0, 20), everyone=True)
     assert not findings.failures, _report(findings, fuzz_site.server)
     assert fuzz_site.server.events("request.failed") == []

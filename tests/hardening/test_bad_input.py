@@ -39,12 +39,22 @@ SOCKET_SLACK = 16 << 20
 """What the loopback socket buffers take of a body before the server reads it (measured: ~4 MB)."""
 
 
+def _seeded_site(prepared: Prepared) -> Iterator[tuple[Site, Seeded]]:
+    seeded = seed(prepared, prepared.data_dir.parent / "bags", np.random.default_rng(7), n_strokes=2)
+    with serve(prepared) as site:
+        yield site, seeded
+
+
 @pytest.fixture(scope="module")
 def seeded_site(prepared_module: Prepared) -> Iterator[tuple[Site, Seeded]]:
-    """The app on a database with two strokes and their scores, shared by the module's tests (which store nothing)."""
-    seeded = seed(prepared_module, prepared_module.data_dir.parent / "bags", np.random.default_rng(7), n_strokes=2)
-    with serve(prepared_module) as site:
-        yield site, seeded
+    """The app on a database (each engine) with two strokes and their scores, shared by the module's tests."""
+    yield from _seeded_site(prepared_module)
+
+
+@pytest.fixture(scope="module")
+def sqlite_site(prepared_sqlite_module: Prepared) -> Iterator[tuple[Site, Seeded]]:
+    """The same on SQLite only, for what does not depend on the engine (file serving, body limits, redirects)."""
+    yield from _seeded_site(prepared_sqlite_module)
 
 
 # --- numbers no row can have -----------------------------------------------------------------------------------
@@ -116,8 +126,8 @@ def test_ids_out_of_range_in_queries_and_bodies_are_refused(seeded_site: tuple[S
     assert site.prepared.scalar("SELECT count(*) FROM jobs") == 1, "only the seeded job"
 
 
-def test_a_cursor_past_the_id_range_is_refused_as_not_issued_here(seeded_site: tuple[Site, Seeded]) -> None:
-    site, _ = seeded_site
+def test_a_cursor_past_the_id_range_is_refused_as_not_issued_here(sqlite_site: tuple[Site, Seeded]) -> None:
+    site, _ = sqlite_site
     for value in (0, 2**31, 10**30):
         cursor = base64.urlsafe_b64encode(json.dumps({"id": value}).encode()).decode().rstrip("=")
         for path in ("/api/v1/users", "/api/v1/strokes", "/api/v1/audit", "/api/v1/jobs", "/api/v1/primitives"):
@@ -201,8 +211,8 @@ def _head(method: str, path: str, token: str | None, extra: str) -> str:
 # --- oversized bodies ---------------------------------------------------------------------------------------------
 
 
-def test_an_upload_declared_too_large_is_refused_before_its_body_is_sent(seeded_site: tuple[Site, Seeded]) -> None:
-    site, _ = seeded_site
+def test_an_upload_declared_too_large_is_refused_before_its_body_is_sent(sqlite_site: tuple[Site, Seeded]) -> None:
+    site, _ = sqlite_site
     before = census(site.prepared.database, site.prepared.data_dir)
     limit = site.prepared.settings().max_upload_bytes
     extra = f"Content-Type: application/octet-stream\r\nContent-Length: {limit + 1}\r\n"
@@ -212,8 +222,8 @@ def test_an_upload_declared_too_large_is_refused_before_its_body_is_sent(seeded_
     assert census(site.prepared.database, site.prepared.data_dir) == before
 
 
-def test_a_chunked_upload_is_refused_as_soon_as_it_passes_the_limit(seeded_site: tuple[Site, Seeded]) -> None:
-    site, _ = seeded_site
+def test_a_chunked_upload_is_refused_as_soon_as_it_passes_the_limit(sqlite_site: tuple[Site, Seeded]) -> None:
+    site, _ = sqlite_site
     before = census(site.prepared.database, site.prepared.data_dir)
     limit = site.prepared.settings().max_upload_bytes
     extra = "Content-Type: application/octet-stream\r\nTransfer-Encoding: chunked\r\n"
@@ -236,9 +246,9 @@ def test_a_chunked_upload_is_refused_as_soon_as_it_passes_the_limit(seeded_site:
     ],
 )
 def test_a_json_or_form_body_far_beyond_any_request_is_refused_before_it_is_read(
-    seeded_site: tuple[Site, Seeded], method: str, path: str, principal: str | None
+    sqlite_site: tuple[Site, Seeded], method: str, path: str, principal: str | None
 ) -> None:
-    site, _ = seeded_site
+    site, _ = sqlite_site
     token = site.prepared.crew.token(principal) if principal else None
     kind = "application/x-www-form-urlencoded" if not path.startswith("/api/") else "application/json"
     declared = _head(method, path, token, f"Content-Type: {kind}\r\nContent-Length: {1 << 30}\r\n")
@@ -329,10 +339,10 @@ ESCAPES = [
 
 
 @pytest.mark.parametrize("prefix", ["/static/", "/replays/files/", "/viser-client/"])
-def test_no_name_climbs_out_of_a_served_directory(seeded_site: tuple[Site, Seeded], prefix: str) -> None:
+def test_no_name_climbs_out_of_a_served_directory(sqlite_site: tuple[Site, Seeded], prefix: str) -> None:
     """The static files, the replay files and viser's client, asked for files beside and above them: the data
     directory's sentinel file, and the repository's own files (the static directory is ``webui/static``)."""
-    site, _ = seeded_site
+    site, _ = sqlite_site
     (site.prepared.data_dir / "sentinel.txt").write_text(SENTINEL)
     (site.prepared.data_dir / "replays").mkdir(exist_ok=True)
     clients = [site.bearer("admin"), site.browser(site.prepared.crew.usernames["admin"]).client]
@@ -363,8 +373,8 @@ def test_no_name_climbs_out_of_a_served_directory(seeded_site: tuple[Site, Seede
         " //evil.example/",
     ],
 )
-def test_the_sign_in_never_sends_a_browser_off_the_site(seeded_site: tuple[Site, Seeded], next_url: str) -> None:
-    site, _ = seeded_site
+def test_the_sign_in_never_sends_a_browser_off_the_site(sqlite_site: tuple[Site, Seeded], next_url: str) -> None:
+    site, _ = sqlite_site
     response = site.sign_in(site.prepared.crew.usernames["evaluator"], next_url=next_url)
     assert response.status_code == 303
     location = response.headers["location"]

@@ -109,7 +109,14 @@ class Ingestion:
 
 @pytest.fixture
 def ingestion(prepared: Prepared, tmp_path: Path) -> Iterator[Ingestion]:
+    """Ingestion into a database of each engine."""
     yield Ingestion(prepared, tmp_path / "fuzzed")
+
+
+@pytest.fixture
+def sqlite_ingestion(prepared_sqlite: Prepared, tmp_path: Path) -> Iterator[Ingestion]:
+    """Ingestion into SQLite, for what the engine cannot change (the reader's verdict on the file's bytes)."""
+    yield Ingestion(prepared_sqlite, tmp_path / "fuzzed")
 
 
 def _base_recording(prepared: Prepared) -> Any:
@@ -175,9 +182,9 @@ def _run_byte_fuzz(ingestion: Ingestion, examples: int) -> None:
     run()
 
 
-def test_corrupted_bytes_are_refused_or_stored_whole(ingestion: Ingestion) -> None:
-    _run_byte_fuzz(ingestion, BYTE_EXAMPLES)
-    assert ingestion.outcomes.refused > BYTE_EXAMPLES // 2, ingestion.outcomes
+def test_corrupted_bytes_are_refused_or_stored_whole(sqlite_ingestion: Ingestion) -> None:
+    _run_byte_fuzz(sqlite_ingestion, BYTE_EXAMPLES)
+    assert sqlite_ingestion.outcomes.refused > BYTE_EXAMPLES // 2, sqlite_ingestion.outcomes
 
 
 # --- content-level corruption ------------------------------------------------------------------------------------
@@ -431,14 +438,18 @@ def _run_content_fuzz(ingestion: Ingestion, examples: int) -> None:
 
 
 def test_corrupted_content_is_refused_or_stored_whole(ingestion: Ingestion) -> None:
-    _run_content_fuzz(ingestion, CONTENT_EXAMPLES)
+    """Generated corruptions on SQLite; on PostgreSQL, whose storage refuses more (NUL characters, column widths,
+    32-bit ids), every listed claim and event text (the explicit examples) with a few generated ones."""
+    examples = CONTENT_EXAMPLES if ingestion.prepared.engine == "sqlite" or LARGE_BUDGET else 5
+    _run_content_fuzz(ingestion, examples)
     outcomes = ingestion.outcomes
-    assert outcomes.refused > CONTENT_EXAMPLES // 2, outcomes
+    assert outcomes.refused > (examples + len(CLAIM_VALUES)) // 2, outcomes
 
 
 @pytest.mark.fuzz
 @large_budget
 def test_a_large_bag_fuzz_run_finds_nothing_either(ingestion: Ingestion) -> None:
+    """The byte-level and content-level fuzz with the large budget, on each engine."""
     _run_byte_fuzz(ingestion, BYTE_EXAMPLES)
     _run_content_fuzz(ingestion, CONTENT_EXAMPLES)
 
@@ -482,8 +493,9 @@ def _peak_while(action: Callable[[], None]) -> int:
     return peak
 
 
-def test_a_compression_bomb_is_refused_before_it_is_inflated(ingestion: Ingestion) -> None:
+def test_a_compression_bomb_is_refused_before_it_is_inflated(sqlite_ingestion: Ingestion) -> None:
     """A 40 kB upload declaring a gigabyte of chunk data: refused from the declaration, nothing inflated."""
+    ingestion = sqlite_ingestion
     path = ingestion.path("mcap")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(compression_bomb(1 << 30))

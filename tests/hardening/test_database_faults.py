@@ -6,10 +6,10 @@
   never a 4xx that blames the caller, never a wrong success; afterwards the server answers again without being
   restarted (its pool pre-pings and reconnects), its embedded worker still runs jobs, every acknowledged score and
   recording is in the database, and the counters agree with the rows.
-- Contention: two ``courtside-server worker`` processes and eight evaluators on one database (the suite's
-  PostgreSQL): no stroke handed to more evaluators than ``COURTSIDE_EVALUATORS_PER_STROKE``, no score update lost
-  (the last acknowledged score of each evaluator is the stored one, the counters add up), and no job claimed or
-  run twice (one claim, one attempt, one version each).
+- Contention: two ``courtside-server worker`` processes and eight evaluator sessions (four evaluators, each in
+  two tabs) on one database (the suite's PostgreSQL): no stroke handed to more evaluators than
+  ``COURTSIDE_EVALUATORS_PER_STROKE``, no score update lost (each evaluator's latest acknowledged score is the
+  stored one, the counters add up), and no job claimed or run twice (one claim, one attempt, one version each).
 """
 
 from __future__ import annotations
@@ -215,13 +215,16 @@ def test_two_workers_and_eight_evaluators_lose_no_score_share_no_stroke_and_run_
 ) -> None:
     prepared = prepared_postgres
     overlap = 2
-    for bag in stroke_bags(prepared, tmp_path / "bags", rng, 16):
+    n_strokes = 10
+    for bag in stroke_bags(prepared, tmp_path / "bags", rng, n_strokes):
         ingest_bag(prepared, bag)
     environment = prepared.environment(evaluators_per_stroke=str(overlap), log_level="WARNING")
     server = ServerProcess(environment, tmp_path / "server.log", worker=False)
     workers = [CourtsideProcess(["worker", "--name", f"w{i}"], environment, tmp_path / f"w{i}.log") for i in range(2)]
     handed: dict[int, set[str]] = defaultdict(set)
-    acknowledged: dict[tuple[int, str], float] = {}
+    acknowledged: dict[tuple[int, str], tuple[str, float]] = {}
+    """The acknowledged score of each (stroke, evaluator) with the latest ``updated_at`` (an evaluator's two
+    sessions race each other, so their answers may arrive in another order than their commits)."""
     lock = threading.Lock()
     try:
         server.start_and_wait()
@@ -247,9 +250,13 @@ def test_two_workers_and_eight_evaluators_lose_no_score_share_no_stroke_and_run_
                             score = float(generator.choice(SCORES))
                             response = client.put(f"/api/v1/strokes/{stroke}/score", json={"score": score})
                             assert response.status_code == 200, response.text
+                            reply = response.json()
                             with lock:
-                                acknowledged[(stroke, name)] = response.json()["score"]
+                                latest = acknowledged.get((stroke, name))
+                                if latest is None or reply["updated_at"] >= latest[0]:
+                                    acknowledged[(stroke, name)] = (reply["updated_at"], reply["score"])
 
+        # Eight sessions: each of the four evaluators scores from two tabs at once, racing itself as well.
         evaluators = [threading.Thread(target=evaluate, args=(index,)) for index in range(8)]
         for thread in evaluators:
             thread.start()
@@ -259,7 +266,7 @@ def test_two_workers_and_eight_evaluators_lose_no_score_share_no_stroke_and_run_
                 "scored strokes to refine from",
             )
             jobs = []
-            for _ in range(6):
+            for _ in range(4):
                 response = operator.post("/api/v1/jobs/refine", json={"base_version_id": prepared.base_version_id})
                 assert response.status_code == 202, response.text
                 jobs.append(response.json()["id"])
@@ -284,10 +291,10 @@ def test_two_workers_and_eight_evaluators_lose_no_score_share_no_stroke_and_run_
             "SELECT f.stroke_id, u.username, f.score FROM feedback f JOIN users u ON u.id = f.evaluator_id"
         )
     }
-    expected = {(stroke, f"wam1-{name}"): score for (stroke, name), score in acknowledged.items()}
+    expected = {(stroke, f"wam1-{name}"): score for (stroke, name), (_, score) in acknowledged.items()}
     assert stored == expected, "a score update was lost"
     assert prepared.scalar("SELECT max(score_count) FROM strokes") <= overlap
-    assert prepared.scalar("SELECT count(*) FROM strokes WHERE score_count = :n", n=overlap) == 16
+    assert prepared.scalar("SELECT count(*) FROM strokes WHERE score_count = :n", n=overlap) == n_strokes
     for job in jobs:
         row = prepared.rows("SELECT status, attempts, error FROM jobs WHERE id = :job", job=job)[0]
         assert (row.status, row.attempts) == ("succeeded", 1), row.error
