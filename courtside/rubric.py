@@ -1,12 +1,14 @@
 """The five-level feedback rubric (the paper's Table 1, DESIGN.md §6) and the statistics computed over scores.
 
 - :data:`RUBRIC`, :data:`SCORES`, :func:`validate_score`: the only scores an evaluator can give.
-- :func:`performance`: the paper's Table 2 row (hit rate, success rate, average reward) with bootstrap intervals.
+- :func:`performance`: the paper's Table 2 row (hit rate, success rate, average reward) with bootstrap intervals;
+  :func:`performance_by_stroke` the same for strokes with several scores (resampling strokes, not scores).
 - :func:`krippendorff_alpha`: agreement between evaluators who scored the same strokes.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from numbers import Real
 from typing import Literal
@@ -165,6 +167,85 @@ def performance(
         weights = weights.astype(float)
         low, high = np.quantile(resampled @ weights, [alpha / 2.0, 1.0 - alpha / 2.0])
         estimates[name] = Estimate(float(counts @ weights / n), float(low), float(high))
+    return Performance(n=n, **estimates)
+
+
+@dataclass(frozen=True)
+class StrokeProfile:
+    """What one scored stroke contributes to the table: its number of scores, how many of them are hits and
+    successes, and their sum. Strokes with the same profile are interchangeable in the bootstrap."""
+
+    n_scores: int
+    n_hits: int
+    n_successes: int
+    total: float
+
+
+def stroke_profile(scores: ArrayLike) -> StrokeProfile:
+    """The profile of one stroke from its rubric scores (one per evaluator)."""
+    values = _rubric_scores(scores)
+    if len(values) == 0:
+        raise ValueError("a scored stroke has at least one score")
+    return StrokeProfile(
+        n_scores=len(values),
+        n_hits=int(np.count_nonzero(values >= HIT_THRESHOLD)),
+        n_successes=int(np.count_nonzero(values >= SUCCESS_THRESHOLD)),
+        total=float(values.sum()),
+    )
+
+
+def performance_by_stroke(
+    profiles: Mapping[StrokeProfile, int],
+    *,
+    rng: np.random.Generator,
+    n_bootstrap: int = 2000,
+    confidence: float = 0.95,
+) -> Performance:
+    """:func:`performance` for strokes scored by several evaluators: a cluster bootstrap over strokes.
+
+    Every score counts in the point estimates (the fraction of scores that are hits, and so on), but the
+    intervals resample whole strokes with all their scores: two evaluators' scores of one stroke are not two
+    independent observations of the primitive, and resampling scores alone would make the intervals too narrow.
+    With one score per stroke this is :func:`performance`.
+
+    Parameters
+    ----------
+    profiles
+        How many strokes have each :class:`StrokeProfile` (see :func:`stroke_profile`); the cost depends on the
+        number of distinct profiles, not of strokes.
+    rng, n_bootstrap, confidence
+        As in :func:`performance`.
+
+    Returns
+    -------
+    Performance
+        ``n`` is the number of strokes.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    if isinstance(n_bootstrap, bool) or not isinstance(n_bootstrap, int | np.integer) or n_bootstrap < 1:
+        raise ValueError(f"n_bootstrap must be a positive integer, got {n_bootstrap!r}")
+    if isinstance(confidence, bool) or not isinstance(confidence, Real) or not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}")
+    # In a fixed order, so that the same strokes and generator give the same intervals whatever order they came in.
+    kept = sorted(
+        ((profile, int(count)) for profile, count in profiles.items() if count),
+        key=lambda item: (item[0].n_scores, item[0].n_hits, item[0].n_successes, item[0].total),
+    )
+    if any(count < 0 for _, count in kept) or any(profile.n_scores < 1 for profile, _ in kept):
+        raise ValueError("stroke counts must be non-negative and every stroke needs at least one score")
+    n = sum(count for _, count in kept)
+    if n == 0:
+        raise ValueError("performance needs at least one scored stroke")
+    counts = np.array([count for _, count in kept], dtype=float)
+    table = np.array([[p.n_scores, p.n_hits, p.n_successes, p.total] for p, _ in kept], dtype=float)
+    resampled = rng.multinomial(n, counts / n, size=int(n_bootstrap)) @ table  # (n_bootstrap, 4) sums
+    observed = counts @ table
+    alpha = 1.0 - float(confidence)
+    estimates = {}
+    for name, column in (("hit_rate", 1), ("success_rate", 2), ("average_reward", 3)):
+        low, high = np.quantile(resampled[:, column] / resampled[:, 0], [alpha / 2.0, 1.0 - alpha / 2.0])
+        estimates[name] = Estimate(float(observed[column] / observed[0]), float(low), float(high))
     return Performance(n=n, **estimates)
 
 

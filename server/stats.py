@@ -1,7 +1,7 @@
 """The operators' figures: the paper's per-version table and the agreement between evaluators.
 
 Both are computed from the current scores only (``feedback``), aggregated in SQL: the table reads one count per
-(version, score level), the agreement one row per score of the strokes that have at least two.
+(version, stroke profile), the agreement one row per score of the strokes that have at least two.
 """
 
 from __future__ import annotations
@@ -12,7 +12,16 @@ import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from courtside.rubric import AlphaLevel, Estimate, UndefinedAgreementError, krippendorff_alpha, performance
+from courtside.rubric import (
+    HIT_THRESHOLD,
+    SUCCESS_THRESHOLD,
+    AlphaLevel,
+    Estimate,
+    StrokeProfile,
+    UndefinedAgreementError,
+    krippendorff_alpha,
+    performance_by_stroke,
+)
 from courtside.schemas import Agreement, EstimateOut, PerformanceTable, VersionPerformance
 from server.models import Feedback, PrimitiveVersion, Stroke
 
@@ -26,45 +35,65 @@ def performance_table(
 ) -> PerformanceTable:
     """Hit rate, success rate and average reward per version of ``robot_id``, with bootstrap intervals.
 
-    Every current score is one observation (with several evaluators per stroke, each of their scores counts).
-    ``n`` is the number of scored strokes, ``n_scores`` the number of scores.
+    Every current score counts in the point estimates (with several evaluators per stroke, each of their scores);
+    the intervals resample strokes with all their scores (``courtside.rubric.performance_by_stroke``). ``n`` is the
+    number of scored strokes, ``n_scores`` the number of scores.
     """
     versions = session.execute(
         sa.select(PrimitiveVersion.id, PrimitiveVersion.version, PrimitiveVersion.status)
         .where(PrimitiveVersion.robot_id == robot_id)
         .order_by(PrimitiveVersion.version)
     ).all()
-    counts: dict[int, list[tuple[float, int]]] = defaultdict(list)
-    for version_id, score, count in session.execute(
-        sa.select(Stroke.primitive_version_id, Feedback.score, sa.func.count())
+    # One row per (version, stroke profile): the strokes grouped by their number of scores, hits, successes and
+    # score sum, which is all the cluster bootstrap needs (a few rows per version, however many strokes).
+    per_stroke = (
+        sa.select(
+            Stroke.primitive_version_id.label("version_id"),
+            sa.func.count().label("n_scores"),
+            sa.func.sum(sa.case((Feedback.score >= HIT_THRESHOLD, 1), else_=0)).label("n_hits"),
+            sa.func.sum(sa.case((Feedback.score >= SUCCESS_THRESHOLD, 1), else_=0)).label("n_successes"),
+            sa.func.sum(Feedback.score).label("total"),
+        )
         .join(Feedback, Feedback.stroke_id == Stroke.id)
         .where(Stroke.robot_id == robot_id, Stroke.primitive_version_id.is_not(None))
-        .group_by(Stroke.primitive_version_id, Feedback.score)
-    ):
-        counts[version_id].append((float(score), int(count)))
-    strokes = dict(
-        session.execute(
-            sa.select(Stroke.primitive_version_id, sa.func.count())
-            .where(Stroke.robot_id == robot_id, Stroke.score_count > 0)
-            .group_by(Stroke.primitive_version_id)
-        ).all()
+        .group_by(Stroke.primitive_version_id, Stroke.id)
+        .subquery()
     )
+    profiles: dict[int, dict[StrokeProfile, int]] = defaultdict(dict)
+    for version_id, n_scores, n_hits, n_successes, total, count in session.execute(
+        sa.select(
+            per_stroke.c.version_id,
+            per_stroke.c.n_scores,
+            per_stroke.c.n_hits,
+            per_stroke.c.n_successes,
+            per_stroke.c.total,
+            sa.func.count(),
+        ).group_by(
+            per_stroke.c.version_id,
+            per_stroke.c.n_scores,
+            per_stroke.c.n_hits,
+            per_stroke.c.n_successes,
+            per_stroke.c.total,
+        )
+    ):
+        # Scores are multiples of 0.25, so their sums are exact in binary floating point on either engine.
+        profile = StrokeProfile(int(n_scores), int(n_hits), int(n_successes), float(total))
+        profiles[version_id][profile] = profiles[version_id].get(profile, 0) + int(count)
     rows = []
     for version_id, number, status in versions:
-        levels = counts.get(version_id, [])
-        scores = np.repeat([score for score, _ in levels], [count for _, count in levels])
+        version_profiles = profiles.get(version_id, {})
         row = VersionPerformance(
             version_id=version_id,
             version=number,
             status=status,
-            n=int(strokes.get(version_id, 0)),
-            n_scores=len(scores),
+            n=sum(version_profiles.values()),
+            n_scores=sum(profile.n_scores * count for profile, count in version_profiles.items()),
             hit_rate=None,
             success_rate=None,
             average_reward=None,
         )
-        if len(scores):
-            result = performance(scores, rng=rng, n_bootstrap=n_bootstrap, confidence=confidence)
+        if version_profiles:
+            result = performance_by_stroke(version_profiles, rng=rng, n_bootstrap=n_bootstrap, confidence=confidence)
             row.hit_rate = _estimate(result.hit_rate)
             row.success_rate = _estimate(result.success_rate)
             row.average_reward = _estimate(result.average_reward)

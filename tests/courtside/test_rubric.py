@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from courtside.rubric import (
     RUBRIC,
     SCORES,
+    StrokeProfile,
     UndefinedAgreementError,
     is_hit,
     is_success,
@@ -19,6 +20,8 @@ from courtside.rubric import (
     level_for_key,
     level_for_score,
     performance,
+    performance_by_stroke,
+    stroke_profile,
     validate_score,
 )
 
@@ -155,6 +158,69 @@ def test_identical_scores_give_a_collapsed_interval() -> None:
     result = performance([1.0] * 12, rng=np.random.default_rng(0))
     assert (result.success_rate.low, result.success_rate.value, result.success_rate.high) == (1.0, 1.0, 1.0)
     assert (result.average_reward.low, result.average_reward.high) == (1.0, 1.0)
+
+
+def _profiles(strokes: list[list[float]]) -> dict[StrokeProfile, int]:
+    profiles: dict[StrokeProfile, int] = {}
+    for scores in strokes:
+        profile = stroke_profile(scores)
+        profiles[profile] = profiles.get(profile, 0) + 1
+    return profiles
+
+
+def test_stroke_profile_counts_hits_successes_and_the_sum() -> None:
+    assert stroke_profile([0.25, 0.5, 2]) == StrokeProfile(n_scores=3, n_hits=2, n_successes=1, total=2.75)
+    with pytest.raises(ValueError, match="at least one score"):
+        stroke_profile([])
+    with pytest.raises(ValueError, match="the rubric"):
+        stroke_profile([0.5, 0.7])
+
+
+def test_one_score_per_stroke_is_the_plain_bootstrap() -> None:
+    scores = np.random.default_rng(4).choice(SCORES, size=300, p=[0.2, 0.1, 0.4, 0.2, 0.1])
+    plain = performance(scores, rng=np.random.default_rng(5), n_bootstrap=20_000)
+    clustered = performance_by_stroke(
+        _profiles([[s] for s in scores]), rng=np.random.default_rng(5), n_bootstrap=20_000
+    )
+    assert clustered.n == plain.n == 300
+    for name in ("hit_rate", "success_rate", "average_reward"):
+        a, b = getattr(plain, name), getattr(clustered, name)
+        assert a.value == pytest.approx(b.value, abs=1e-12)
+        assert b.low == pytest.approx(a.low, abs=0.01) and b.high == pytest.approx(a.high, abs=0.01)
+
+
+def test_evaluators_who_agree_do_not_narrow_the_interval() -> None:
+    """Forty strokes each scored alike by three evaluators hold the information of forty scores, not 120: the
+    stroke-level interval is as wide as that of the forty, while resampling the 120 scores would be ~1/√3 as wide."""
+    scores = list(np.random.default_rng(6).choice(SCORES, size=40))
+    once = performance(scores, rng=np.random.default_rng(7), n_bootstrap=20_000).average_reward
+    thrice = performance_by_stroke(
+        _profiles([[s, s, s] for s in scores]), rng=np.random.default_rng(7), n_bootstrap=20_000
+    ).average_reward
+    naive = performance(scores * 3, rng=np.random.default_rng(7), n_bootstrap=20_000).average_reward
+    assert thrice.value == pytest.approx(once.value)
+    assert thrice.high - thrice.low == pytest.approx(once.high - once.low, rel=0.05)
+    assert naive.high - naive.low < 0.7 * (thrice.high - thrice.low)
+
+
+def test_every_score_counts_in_the_point_estimate() -> None:
+    result = performance_by_stroke(_profiles([[2, 0], [1], [0.5, 0.5, 0.25]]), rng=np.random.default_rng(0))
+    assert result.n == 3
+    assert result.average_reward.value == pytest.approx(4.25 / 6)
+    assert result.hit_rate.value == pytest.approx(4 / 6)
+    assert result.success_rate.value == pytest.approx(2 / 6)
+
+
+def test_performance_by_stroke_refuses_bad_input() -> None:
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="at least one scored stroke"):
+        performance_by_stroke({}, rng=rng)
+    with pytest.raises(ValueError, match="at least one score"):
+        performance_by_stroke({StrokeProfile(0, 0, 0, 0.0): 2}, rng=rng)
+    with pytest.raises(ValueError, match="non-negative"):
+        performance_by_stroke({StrokeProfile(1, 1, 1, 1.0): -1}, rng=rng)
+    with pytest.raises(ValueError, match="n_bootstrap"):
+        performance_by_stroke({StrokeProfile(1, 1, 1, 1.0): 1}, rng=rng, n_bootstrap=0)
 
 
 @pytest.mark.parametrize(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from courtside.rubric import krippendorff_alpha, performance
+from courtside.rubric import StrokeProfile, krippendorff_alpha, performance_by_stroke, stroke_profile
 from server import versions
 from server.api.stats import BOOTSTRAP_SEED
 from server.audit import CLI
@@ -32,13 +32,17 @@ def test_the_table_has_a_row_per_version_with_the_rubric_statistics(api: Stack) 
     ids = api.upload_strokes(len(scores), version_id=base_id, checksum=checksum)
     for stroke_id, score in zip(ids, scores, strict=True):
         _score(api, stroke_id, score)
-    _score(api, ids[0], 0.25, evaluator=1)  # a second opinion: every score counts
+    _score(api, ids[0], 0.25, evaluator=1)  # a second opinion: every score counts, strokes are resampled
     table = api.operator.get(f"/api/v1/robots/{api.team.robot_id}/performance").json()
     assert (table["confidence"], table["n_bootstrap"]) == (0.95, api.settings.stats_bootstrap_samples)
     base_row, child_row = table["rows"]
     assert (child_row["version_id"], child_row["n"], child_row["hit_rate"]) == (child, 0, None)
-    expected = performance(
-        np.array(sorted([*scores, 0.25])),
+    strokes = [[0.0, 0.25], *[[score] for score in scores[1:]]]
+    profiles: dict[StrokeProfile, int] = {}
+    for profile in map(stroke_profile, strokes):
+        profiles[profile] = profiles.get(profile, 0) + 1
+    expected = performance_by_stroke(
+        profiles,
         rng=np.random.default_rng(BOOTSTRAP_SEED),
         n_bootstrap=api.settings.stats_bootstrap_samples,
         confidence=0.95,
