@@ -36,6 +36,18 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
+def port_is_free(port: int) -> bool:
+    """Whether nothing listens on loopback ``port`` (bound as the server binds it, with ``SO_REUSEADDR``, so
+    connections of a killed server left in TIME_WAIT do not count)."""
+    with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
+
+
 def wait_for(condition: Callable[[], T], what: str, *, timeout: float = 60.0, poll: float = 0.05) -> T:
     """Call ``condition`` until it returns something truthy; raise with ``what`` after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
@@ -127,7 +139,14 @@ class ServerProcess(CourtsideProcess):
         return f"http://127.0.0.1:{self.port}"
 
     def start_and_wait(self, timeout: float = 120.0) -> str:
-        """Start the server and wait until ``/readyz`` answers 200; returns the base URL."""
+        """Start the server and wait until ``/readyz`` answers 200; returns the base URL.
+
+        A restart never races the previous process for the port: starting while this server still runs is an
+        error, and the new process starts only once nothing listens on the port (so ``/readyz`` is its answer).
+        """
+        if self.running():
+            raise RuntimeError(f"the server (pid {self.pid}) is still running; kill or stop it before a restart")
+        wait_for(lambda: port_is_free(self.port), f"port {self.port} to be free", timeout=timeout)
         self.start()
 
         def ready() -> bool:

@@ -1,8 +1,9 @@
 """The robot's side under faults, through the real agent client against a real server process.
 
-- The network cut: the server unreachable at first (the agent spools), then killed again in the middle of an
-  upload (its acknowledgement may be lost), down for a while as more recordings arrive, and back: every recording
-  the robot spooled is stored exactly once, in spool order, and the spool is empty.
+- The network cut: the server unreachable at first (the agent spools), then, once it is up, SIGKILLed in the middle
+  of an upload it is receiving (the body sent in part, no answer), down for a while as more recordings arrive, and
+  back: every recording the robot spooled is stored exactly once, in spool order, and the spool is empty. (A reply
+  lost after the server stored the recording is tested in ``tests/robot_agent/test_client.py``.)
 - A lying server: versions published behind the server's back (rows written straight into its database) whose
   document fails the robot's own safety gate while the server's record says it passed, whose document does not match
   its checksum, or whose checksum does not match its document. The robot refuses each, keeps the version it had,
@@ -13,8 +14,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import signal
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,31 +51,119 @@ def server(prepared_sqlite: Prepared, tmp_path: Path) -> Iterator[ServerProcess]
         process.stop()
 
 
-class CuttingTransport(httpx.BaseTransport):
-    """httpx's transport, but the ``cut_at``-th upload SIGKILLs the server ``delay`` seconds after it is sent."""
+@dataclass
+class Cut:
+    """What the cut upload went through.
 
-    def __init__(self, server: ServerProcess, *, cut_at: int, delay: float) -> None:
+    Attributes
+    ----------
+    sha256
+        The recording whose upload was cut.
+    body_bytes, sent_bytes
+        Its size, and how much of it had been handed to the socket when the server was killed (always less).
+    staged
+        Whether the live server had begun staging that very upload (a new ``tmp/*.part``) before it was killed.
+    returncode
+        The killed server's exit status.
+    error
+        What the client got instead of a response.
+    answered
+        The status of a response, had one come.
+    """
+
+    sha256: str
+    body_bytes: int
+    sent_bytes: int = 0
+    staged: bool = False
+    returncode: int | None = None
+    error: Exception | None = None
+    answered: int | None = None
+
+
+class _CutBody(httpx.SyncByteStream):
+    """An upload's body that stops after ``sent`` bytes, SIGKILLs the server once it is seen staging the upload,
+    and then offers the rest (to a connection whose far end is gone)."""
+
+    def __init__(self, data: bytes, sent: int, transport: CuttingTransport) -> None:
+        self._data = data
+        self._sent = sent
+        self._transport = transport
+
+    def __iter__(self) -> Iterator[bytes]:
+        # The request's head is written before the body is iterated; each chunk is written before the next is asked
+        # for, so when this resumes the first ``sent`` bytes have been handed to the socket.
+        if self._sent > 0:
+            yield self._data[: self._sent]
+        self._transport.kill_mid_body(self._sent)
+        yield self._data[self._sent :]
+
+
+class CuttingTransport(httpx.BaseTransport):
+    """httpx's transport, cutting one upload in the middle: once :meth:`arm` has been called and the live server
+    has acknowledged ``cut_after`` more uploads, the next upload sends a random part of its body (at least one byte
+    short), waits until the server is staging it and SIGKILLs the server."""
+
+    def __init__(self, server: ServerProcess, staging: Path, rng: np.random.Generator, *, cut_after: int) -> None:
         self._inner = httpx.HTTPTransport()
         self._server = server
-        self._cut_at = cut_at
-        self._delay = delay
-        self.uploads = 0
-        self.cut = threading.Event()
+        self._staging = staging
+        self._rng = rng
+        self._cut_after = cut_after
+        self._armed = False
+        self._staged_before: set[str] = set()
+        self.acknowledged = 0
+        """Uploads answered 2xx since :meth:`arm`."""
+        self.cut: Cut | None = None
+        self.done = threading.Event()
+
+    def arm(self) -> None:
+        """Count acknowledged uploads from now on (call it when the server is known to be up)."""
+        self._armed = True
 
     def handle_request(self, request: httpx.Request) -> httpx.Response:
-        if request.method == "POST" and request.url.path.endswith("/recordings"):
-            self.uploads += 1
-            if self.uploads == self._cut_at:
-                timer = threading.Timer(self._delay, self._kill)
-                timer.start()
-        return self._inner.handle_request(request)
+        if not (self._armed and request.method == "POST" and request.url.path.endswith("/recordings")):
+            return self._inner.handle_request(request)
+        cutting = self.acknowledged == self._cut_after and not self.done.is_set()
+        if cutting:
+            data = request.read()
+            self.cut = Cut(hashlib.sha256(data).hexdigest(), len(data))
+            self._staged_before = self._staged_names()
+            request.stream = _CutBody(data, int(self._rng.integers(0, len(data))), self)
+        try:
+            response = self._inner.handle_request(request)
+        except httpx.TransportError as exc:
+            if cutting and self.cut is not None:
+                self.cut.error = exc
+            raise
+        if cutting and self.cut is not None:
+            self.cut.answered = response.status_code
+        elif response.status_code < 300:
+            self.acknowledged += 1
+        return response
 
-    def _kill(self) -> None:
+    def _staged_names(self) -> set[str]:
+        return {path.name for path in self._staging.glob("*.part")}
+
+    def kill_mid_body(self, sent: int) -> None:
+        assert self.cut is not None
+        self.cut.sent_bytes = sent
+        self.cut.staged = _poll(lambda: self._staged_names() - self._staged_before, timeout=30.0)
         self._server.kill()
-        self.cut.set()
+        self.cut.returncode = self._server.process.returncode if self._server.process else None
+        self.done.set()
 
     def close(self) -> None:
         self._inner.close()
+
+
+def _poll(condition: Callable[[], object], *, timeout: float) -> bool:
+    """Whether ``condition`` became truthy within ``timeout`` s (polled every 5 ms)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
 
 
 def _recording(prepared: Prepared, rng: np.random.Generator) -> Any:
@@ -83,7 +175,7 @@ def test_the_agent_spools_through_a_network_cut_and_delivers_each_recording_exac
 ) -> None:
     prepared = prepared_sqlite
     spool = Spool(tmp_path / "spool")
-    transport = CuttingTransport(server, cut_at=6, delay=float(rng.uniform(0.0, 0.12)))
+    transport = CuttingTransport(server, prepared.data_dir / "tmp", rng.spawn(1)[0], cut_after=5)
     client = RobotClient(server.base_url, prepared.crew.token("robot") or "", transport=transport)
     delivered: list[Delivery] = []
     uploader = Uploader(spool, client, rng=rng, on_delivered=delivered.append, backoff_base=0.05, backoff_cap=0.5)
@@ -101,17 +193,26 @@ def test_the_agent_spools_through_a_network_cut_and_delivers_each_recording_exac
         assert not uploader.wait_until_empty(1.0) and len(spool) == 4
         server.start_and_wait()
         assert uploader.wait_until_empty(60)
-        put(8)  # the 6th upload cuts the network while it is on its way
-        wait_for(transport.cut.is_set, "the cut")
+        transport.arm()
+        put(8)  # five are acknowledged, the sixth is cut on its way
+        wait_for(transport.done.is_set, "the cut")
+        cut = transport.cut
+        assert cut is not None and cut.sha256 == spooled[9]
+        assert cut.staged, "the server was killed before it began receiving the cut upload"
+        assert cut.sent_bytes < cut.body_bytes and cut.returncode == -signal.SIGKILL
+        assert cut.answered is None and isinstance(cut.error, httpx.TransportError), "the cut upload was answered"
+        assert not server.running()
         put(2)  # while the server is down
-        assert len(spool) > 0
+        assert len(spool) == 5, "the cut recording and every later one wait in the spool"
+        stored = [sha for (sha,) in prepared.rows("SELECT sha256 FROM recordings ORDER BY id")]
+        assert stored == spooled[:9], "a body cut short is never stored"
         server.start_and_wait()
         assert uploader.wait_until_empty(60)
     finally:
         uploader.stop()
         client.close()
-    stored = prepared.rows("SELECT id, sha256 FROM recordings ORDER BY id")
-    assert [sha for _, sha in stored] == spooled, "each recording once, in the order the robot spooled them"
+    stored = [sha for (sha,) in prepared.rows("SELECT sha256 FROM recordings ORDER BY id")]
+    assert stored == spooled, "each recording once, in the order the robot spooled them"
     assert [d.reply.sha256 for d in delivered] == spooled
     assert len(spool) == 0 and not any(spool.rejected_dir.iterdir())
     assert integrity_problems(prepared.database, prepared.data_dir) == []
