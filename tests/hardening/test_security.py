@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 
+from courtside.bags import TOPIC_GROUND_TRUTH
 from courtside.schemas import RefineRequest
 from server import accounts
 from server.audit import CLI
@@ -29,6 +30,7 @@ from server.cli import main as cli_main
 from server.jobs import Worker
 from server.models import ApiToken
 from server.refine import request_refinement
+from server.replay.service import REPLAY
 from server.web.limits import MAX_FAILURES
 from tests.hardening.conftest import PASSWORD, PRINCIPALS, SECRET, Prepared
 from tests.hardening.integrity import census
@@ -36,6 +38,7 @@ from tests.hardening.roles import ACCESS, SAFE_METHODS, served_routes
 from tests.hardening.seed import Seeded, seed
 from tests.hardening.site import Browser, Site, serve
 from tests.webui.recordings import GROUND_TRUTH_SENTINEL
+from tests.webui.viser_file import ViserRecording, read_viser
 
 USERS = ("evaluator", "operator", "admin")
 
@@ -361,16 +364,48 @@ def _evaluator_request(callers: Callers, method: str, template: str) -> httpx.Re
     return callers.site.bearer_client(token).request(method, path, json=body)
 
 
+def _built_stroke_replay(callers: Callers, stroke: int) -> tuple[list[httpx.Response], ViserRecording]:
+    """The evaluator asks for the stroke's replay (``POST /replays/strokes/{id}``), the queued job is run by a worker
+    in this process (the site has none), and the evaluator asks again and fetches what the player loads: the viser
+    client and the replay file. Returns the status answers and the client's, and the decoded file."""
+    site, prepared = callers.site, callers.site.prepared
+    evaluator = site.bearer("evaluator")
+    asked = evaluator.post(f"/replays/strokes/{stroke}")
+    assert asked.status_code == 200, asked.text
+    status = asked.json()
+    if status["state"] != "ready":
+        assert status["state"] == "queued", status
+        job_id = status["job_id"]
+        worker = Worker(prepared.database, prepared.settings(), name="replays", kinds={"replay": REPLAY})
+        for _ in range(50):  # other replays asked for by earlier tests may be queued before this one
+            if prepared.scalar("SELECT status FROM jobs WHERE id = :job", job=job_id) in ("succeeded", "failed"):
+                break
+            assert worker.run_once(), f"replay job {job_id} was never claimed"
+        job = prepared.rows("SELECT status, error FROM jobs WHERE id = :job", job=job_id)[0]
+        assert job.status == "succeeded", job.error
+    ready = evaluator.post(f"/replays/strokes/{stroke}")
+    assert ready.status_code == 200 and ready.json()["state"] == "ready", ready.text
+    browser = site.browser(prepared.crew.usernames["evaluator"]).client  # the test's own may have signed out
+    player = browser.get(ready.json()["player"])
+    replay_file = browser.get(ready.json()["file"])
+    assert player.status_code == 200 and replay_file.status_code == 200, (player.status_code, replay_file.text)
+    recording = read_viser(replay_file.content)
+    assert recording.duration > 0.0 and len(recording.messages) > 100, "the replay shows the stroke"
+    return [asked, ready, player], recording
+
+
 def test_the_ground_truth_reaches_no_response_an_evaluator_can_get(callers: Callers) -> None:
     """Every route an evaluator may call, as the evaluator, for a stroke whose ground truth (and whose bag) holds
-    a sentinel; the replay built for that stroke too. The operator's ground-truth route shows it: the sentinel is
-    there to be found."""
+    a sentinel; and that stroke's replay, built and fetched as the evaluator's player fetches it. The operator's
+    ground-truth route and the bag show the ground truth: it is there to be found."""
     site = callers.site
     stroke = callers.seeded.stroke_ids[0]
     operator = site.bearer("operator")
-    assert GROUND_TRUTH_SENTINEL in operator.get(f"/api/v1/strokes/{stroke}/ground-truth").text
+    truth = operator.get(f"/api/v1/strokes/{stroke}/ground-truth")
+    assert truth.status_code == 200 and truth.json()["outcome"] == GROUND_TRUTH_SENTINEL
     blob = operator.get(f"/api/v1/recordings/{callers.seeded.recording_ids[0]}/bag").content
     assert GROUND_TRUTH_SENTINEL.encode() in blob, "the bag itself carries the ground truth"
+    assert TOPIC_GROUND_TRUTH.encode() in blob
     reachable = sorted((m, t) for (m, t), access in ACCESS.items() if "evaluator" in access.allowed)
     leaked = []
     for method, template in reachable:
@@ -380,6 +415,17 @@ def test_the_ground_truth_reaches_no_response_an_evaluator_can_get(callers: Call
     assert leaked == []
     for template in ("/api/v1/recordings/{recording_id}/bag", "/api/v1/strokes/{stroke_id}/ground-truth"):
         assert site.bearer("evaluator").get(callers.path(template)).status_code == 403
+
+    # The replay: the file decompressed (messages and buffers) and the status answers hold no part of the ground
+    # truth: not its outcome (the sentinel), not one of its keys, not the topic it was recorded on; the viser client
+    # that plays it (static, the same for every replay) does not hold the sentinel either.
+    answers, recording = _built_stroke_replay(callers, stroke)
+    markers = [GROUND_TRUTH_SENTINEL, TOPIC_GROUND_TRUTH, "ground_truth", *truth.json()]
+    found = {marker for marker in markers if marker.encode() in recording.payload}
+    for answer in answers:
+        searched = markers if answer.headers["content-type"].startswith("application/json") else markers[:1]
+        found |= {f"{marker} in {answer.url.path}" for marker in searched if marker in answer.text}
+    assert found == set()
 
 
 # --- the audit trail ---------------------------------------------------------------------------------------------
