@@ -1,12 +1,15 @@
 """The HTTP API fuzzed from its own OpenAPI document with schemathesis, against a real server process.
 
-``courtside-server serve`` runs on a prepared database (SQLite, then PostgreSQL) holding real strokes, scores, a
-candidate version and a job, so generated ids reach real rows. Every operation of ``/openapi.json`` is called with
-the token of every principal (anonymous, both robots, evaluator, operator, admin): schemathesis' positive cases
-(valid by the schema) and negative ones (violating it) for the principals the route admits, a few cases for the
-ones it refuses. Each answer must be no 5xx, a status the operation documents, the documented content type and
-schema, and for every error a problem detail (``application/problem+json``) whose ``status`` is the answer's and
-whose ``detail`` says something. Failures are collected over the whole run, so one run reports every defect.
+``courtside-server serve`` runs on a prepared database (SQLite; under ``make fuzz`` SQLite, then PostgreSQL) holding
+real strokes, scores, a candidate version and a job, so generated ids reach real rows. Every operation of
+``/openapi.json`` is called with the token of every principal (anonymous, both robots, evaluator, operator, admin).
+In the normal run the first principal the route admits (anonymous for a public route) gets schemathesis' positive
+cases (valid by the schema) and negative ones (violating it), and every other principal, admitted or refused, one
+positive case; the large run (``make fuzz``) gives every principal the route admits positive and negative cases, and
+the ones it refuses a few positive cases each. Each answer must be no 5xx, a status the operation documents, the
+documented content type and schema, and for every error a problem detail (``application/problem+json``) whose
+``status`` is the answer's and whose ``detail`` says something. Failures are collected over the whole run, so one
+run reports every defect.
 
 Tokens are issued afresh for each operation and the crew's roles restored after it: the fuzzer may revoke its own
 token (``DELETE /me/token``) or demote the admin, and the next operation still starts from the same crew.
@@ -45,7 +48,6 @@ from tests.hardening.conftest import (
     SECRET,
     Prepared,
     Templates,
-    budget,
     copied_postgres,
     copied_sqlite,
     large_budget,
@@ -54,10 +56,14 @@ from tests.hardening.processes import ServerProcess
 from tests.hardening.roles import ACCESS, Access
 from tests.hardening.seed import seed
 
-ALLOWED_EXAMPLES = budget(4, 60)
-"""Positive and negative cases per operation for each principal the route admits."""
-REFUSED_EXAMPLES = budget(1, 10)
-"""Cases per operation for each principal it refuses (the answer must be a 401/403 problem)."""
+ALLOWED_EXAMPLES = 4
+"""Normal run: positive and (as many) negative cases per operation for the first principal the route admits."""
+REFUSED_EXAMPLES = 1
+"""Normal run: positive cases per operation for every other principal, admitted or refused."""
+LARGE_ALLOWED_EXAMPLES = 200
+"""Large run: positive and (as many) negative cases per operation for every principal the route admits."""
+LARGE_REFUSED_EXAMPLES = 20
+"""Large run: positive cases per operation for every principal the route refuses."""
 MAX_WAIT = 0.5
 """Longest ``?wait=`` sent to the robot's long poll, s."""
 
@@ -168,9 +174,9 @@ def explore(
 
 
 def examples_for(access: Access, principal: str, *, allowed: int, refused: int, everyone: bool) -> int:
-    """How many cases ``principal`` gets on a route: the full budget for the first principal the route admits
-    (for a public route: anonymous), one case for each of the others (``allowed`` for all admitted when
-    ``everyone``)."""
+    """How many cases ``principal`` gets on a route: ``allowed`` for the first principal the route admits (for a
+    public route: anonymous), or for every admitted one when ``everyone``; ``refused`` for each of the others.
+    :func:`fuzz` adds negative cases for a principal whose count is above ``refused``."""
     admitted = [p for p in PRINCIPALS if p in access.allowed]
     if principal not in admitted:
         return refused
@@ -266,7 +272,14 @@ def test_every_operation_answers_every_caller_with_a_documented_status_and_a_pro
 @pytest.mark.fuzz
 @large_budget
 def test_a_large_fuzz_run_finds_nothing_either(fuzz_site: FuzzSite) -> None:
-    """Every admitted principal with the full budget, both generation modes, on each engine."""
-    findings = fuzz(fuzz_site.prepared, fuzz_site.server, allowed=budget(0, 200), refused=budget(0, 20), everyone=True)
+    """Every admitted principal with the large budget in both generation modes, every refused one with positive
+    cases, on each engine."""
+    findings = fuzz(
+        fuzz_site.prepared,
+        fuzz_site.server,
+        allowed=LARGE_ALLOWED_EXAMPLES,
+        refused=LARGE_REFUSED_EXAMPLES,
+        everyone=True,
+    )
     assert not findings.failures, _report(findings, fuzz_site.server)
     assert fuzz_site.server.events("request.failed") == []
