@@ -1,13 +1,15 @@
 """Sustained load on loopback: 20 evaluators scoring and 5 robots uploading, against PostgreSQL, bounded in time.
 
 A ``courtside-server serve`` process (embedded worker) on a scratch PostgreSQL database holding a crew of 20
-evaluators and 5 robots, each robot with a published primitive and ``--strokes`` strokes already in the queue.
-For ``--seconds`` each evaluator, a thread with its own connection, asks the queue for a stroke, watches it
-(``GET /strokes/{id}``) and scores it, and when the queue has nothing for it changes one of its earlier scores;
-each robot uploads a new recording every ``--cadence`` seconds (a ball launcher's rhythm). Reported: requests
-tried, throughput, p50/p99 latency per kind of request, errors (target zero), and the check that every accepted
-request is in the database afterwards: every acknowledged recording with its blob, every evaluator's last
-acknowledged score as the stored one, the counters adding up (``tests/hardening/integrity.py``).
+evaluators and 5 robots, each robot with a published primitive, and ``--strokes`` strokes already in the queue,
+shared round-robin among the robots (40 each by default). For ``--seconds`` each evaluator, a thread with its own
+connection, asks the queue for a stroke, watches it (``GET /strokes/{id}``) and scores it, and when the queue has
+nothing for it changes one of its earlier scores; each robot uploads a new recording every ``--cadence`` seconds (a
+ball launcher's rhythm). Reported: requests tried, throughput, p50/p99 latency per kind of request, errors (target
+zero), and the check that every accepted request is in the database afterwards: every acknowledged recording with
+its blob, every evaluator's last acknowledged score as the stored one, the counters adding up
+(``tests/hardening/integrity.py``). The exit status is 1 (after the figures are printed) on any error, any
+acknowledged recording or score missing, or any integrity problem.
 
 The peer, measured in the same run before the load starts: the same requests made one at a time by a single
 client against the same server (its unloaded latency), so the figures say what the load costs.
@@ -234,14 +236,16 @@ def unloaded(base_url: str, fleet: Fleet, recorder: Recorder, n: int) -> dict[st
 
 
 def verify(database: Database, data_dir: Path, recorder: Recorder) -> dict[str, Any]:
-    """Every accepted request in the database: acknowledged recordings and each evaluator's last score."""
+    """Every accepted request in the database: acknowledged recordings with their blobs, each evaluator's last
+    score, and the integrity census."""
+    blobs = BlobStore(data_dir / "blobs", data_dir / "tmp")
     with database.reading() as session:
         recordings = dict(session.execute(sa.text("SELECT sha256, id FROM recordings")).all())
         stored = {
             (s, e): score
             for s, e, score in session.execute(sa.text("SELECT stroke_id, evaluator_id, score FROM feedback")).all()
         }
-    lost_uploads = [sha for sha, rid in recorder.uploads.items() if recordings.get(sha) != rid]
+    lost_uploads = [sha for sha, rid in recorder.uploads.items() if recordings.get(sha) != rid or not blobs.exists(sha)]
     lost_scores = [key for key, score in recorder.scores.items() if stored.get(key) != score]
     return {
         "acknowledged_uploads": len(recorder.uploads),
@@ -258,7 +262,12 @@ def main() -> int:
     parser.add_argument("--evaluators", type=int, default=20)
     parser.add_argument("--robots", type=int, default=5)
     parser.add_argument("--cadence", type=float, default=2.0, help="s between a robot's uploads (default 2)")
-    parser.add_argument("--strokes", type=int, default=200, help="strokes in the queue before the load")
+    parser.add_argument(
+        "--strokes",
+        type=int,
+        default=200,
+        help="strokes in the queue before the load, all robots together, shared round-robin (default 200)",
+    )
     parser.add_argument("--seed", type=int, default=2026)
     args = parser.parse_args()
     if not (args.seconds > 0 and args.evaluators > 0 and args.robots > 0 and args.cadence > 0):
@@ -351,7 +360,8 @@ def main() -> int:
         if checked["integrity_problems"]:
             log("integrity problems: " + "; ".join(checked["integrity_problems"][:10]))
         sys.stdout.write(json.dumps(result) + "\n")
-        return 0 if errors == 0 and not checked["lost_uploads"] and not checked["lost_scores"] else 1
+        sound = not (checked["lost_uploads"] or checked["lost_scores"] or checked["integrity_problems"])
+        return 0 if errors == 0 and sound else 1
     finally:
         if server is not None:
             server.stop()
