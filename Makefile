@@ -42,7 +42,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 
 fuzz: $(STAMP)
-	COURTSIDE_FUZZ_BUDGET=large $(PY) -m pytest -m fuzz tests $(PYTEST_ARGS)
+	COURTSIDE_FUZZ_BUDGET=large $(PY) -m pytest -m fuzz --timeout 3600 tests $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
