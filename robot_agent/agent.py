@@ -4,10 +4,12 @@ The loop (docs/agent.md):
 
 1. Ask the server who the token belongs to (the robot's name goes into every recording).
 2. Without an adopted primitive, long-poll the robot's pull until one is published, and say so.
-3. Play one ball in the simulated lab with the adopted version (its conditioned mean, or a sample of the
-   conditioned ProMP with ``explore``).
-4. Write the recording to the spool (fsynced) and its ground truth to the ledger; the uploader thread sends the
-   spool to the server in order, and keeps it while the server is unreachable.
+3. Play one ball on the robot's court (``robot_agent.court``: the simulated lab by default, a real robot's drivers
+   through ``HardwareCourt``) with the adopted version (its conditioned mean, or a sample of the conditioned ProMP
+   with ``explore``). A court that saw no ball says so; the agent logs it and tries again.
+4. Write the recording to the spool (fsynced) and, when the court knows it (the simulated lab does), the ball's
+   ground truth to the ledger; the uploader thread sends the spool to the server in order, and keeps it while the
+   server is unreachable.
 5. Pull between balls with the ETag it holds. A new version is adopted only if its checksum verifies and the
    robot's own safety gate passes (``courtside.safety.check_primitive`` with the limits of the robot's own URDF);
    otherwise it is refused loudly — an error log and a ``primitive_refused`` event in the next recording — and the
@@ -54,7 +56,9 @@ from robot_agent.client import (
     sha256_of,
 )
 from robot_agent.controller import PrimitiveStroke
+from robot_agent.court import Court, CourtFactory, NoBallError
 from robot_agent.ledger import GroundTruthLedger, LedgerEntry
+from robot_agent.sim.court import SimulatedCourt
 from robot_agent.sim.lab import LabConfig
 from robot_agent.sim.world import SimulatedLab
 
@@ -136,9 +140,10 @@ class AgentConfig:
     explore : bool
         Execute samples of the conditioned ProMP instead of its mean.
     seed : int
-        Seed of the simulated lab (ball ``k`` of seed ``s`` is always the same ball).
+        Seed of the simulated lab (ball ``k`` of seed ``s`` is always the same ball); part of every ball id.
     ledger : pathlib.Path or None
-        Where the ground-truth ledger goes (default ``<spool_dir>/ledger.jsonl``).
+        Where the ground-truth ledger goes (default ``<spool_dir>/ledger.jsonl``); only a court that knows the
+        truth (the simulated lab) writes to it.
     urdf : pathlib.Path or None
         The robot's own URDF, whose limits the local safety gate uses (default: the bundled model).
     n_sigma : float
@@ -231,6 +236,30 @@ class AgentState:
             stream.flush()
             os.fsync(stream.fileno())
         os.replace(temporary, path)
+
+
+@dataclass(frozen=True)
+class SpooledBall:
+    """One ball played by :meth:`RobotAgent.play_one`.
+
+    Attributes
+    ----------
+    ball_id : str
+    primitive_version : int
+        The server's id of the version it was played with.
+    path : pathlib.Path
+        Its recording in the spool (until the uploader delivers it).
+    sha256 : str
+        The recording's sha256.
+    truth : LedgerEntry or None
+        The line written to the ground-truth ledger; None when the court knows no truth (a real robot).
+    """
+
+    ball_id: str
+    primitive_version: int
+    path: Path
+    sha256: str
+    truth: LedgerEntry | None
 
 
 @dataclass
@@ -347,7 +376,7 @@ def local_gate_problem(primitive: StrokePrimitive, model: RobotModel, *, n_sigma
 
 
 class RobotAgent:
-    """Plays balls in the simulated lab against a server (see the module docstring).
+    """Plays balls on a court against a server (see the module docstring).
 
     Parameters
     ----------
@@ -355,7 +384,11 @@ class RobotAgent:
     client : RobotClient, optional
         Default: one for ``config.server`` and ``config.token``.
     lab_config : robot_agent.sim.lab.LabConfig, optional
-        The simulated lab (default: ``LabConfig()``).
+        The simulated lab of the default court (default: ``LabConfig()``).
+    court_for : callable, optional
+        ``court_for(robot)`` builds the :class:`robot_agent.court.Court` the robot named ``robot`` plays on, once
+        the server has said the name (a real robot: a ``HardwareCourt`` on its drivers). Default: the simulated lab
+        of ``lab_config``, seeded with ``config.seed``.
     rng : numpy.random.Generator, optional
         The back-offs' jitter (default: seeded from ``config.seed``).
     lock : DirectoryLock, optional
@@ -365,6 +398,8 @@ class RobotAgent:
     ------
     SpoolBusyError
         When another agent uses the spool directory.
+    ValueError
+        When both ``lab_config`` and ``court_for`` are given.
     """
 
     def __init__(
@@ -373,13 +408,16 @@ class RobotAgent:
         *,
         client: RobotClient | None = None,
         lab_config: LabConfig | None = None,
+        court_for: CourtFactory | None = None,
         rng: np.random.Generator | None = None,
         lock: DirectoryLock | None = None,
     ) -> None:
+        if lab_config is not None and court_for is not None:
+            raise ValueError("lab_config configures the default, simulated court: give it or court_for, not both")
         self.config = config
         self._lock = lock if lock is not None else DirectoryLock(config.spool_dir)
         try:
-            self._setup(config, client, lab_config, rng)
+            self._setup(config, client, lab_config, court_for, rng)
         except BaseException:
             self._lock.release()
             raise
@@ -389,6 +427,7 @@ class RobotAgent:
         config: AgentConfig,
         client: RobotClient | None,
         lab_config: LabConfig | None,
+        court_for: CourtFactory | None,
         rng: np.random.Generator | None,
     ) -> None:
         self.client = client if client is not None else RobotClient(config.server, config.token)
@@ -399,7 +438,8 @@ class RobotAgent:
         self.state = AgentState.load(self._state_path)
         self._rng = rng if rng is not None else np.random.default_rng([config.seed, 0x5EED])
         self._lab_config = lab_config
-        self._lab: SimulatedLab | None = None
+        self._court_for: CourtFactory = self._simulated_court if court_for is None else court_for
+        self._court: tuple[str, Court] | None = None
         self.report = AgentReport(robot=self.state.robot)
         self.uploader = Uploader(
             self.spool,
@@ -595,10 +635,13 @@ class RobotAgent:
 
     # -- one ball ----------------------------------------------------------------------------------------------
 
-    def _lab_for(self, robot: str) -> SimulatedLab:
-        if self._lab is None or self._lab.robot != robot:
-            self._lab = SimulatedLab(self._lab_config, model=self.model, seed=self.config.seed, robot=robot)
-        return self._lab
+    def _simulated_court(self, robot: str) -> Court:
+        return SimulatedCourt(SimulatedLab(self._lab_config, model=self.model, seed=self.config.seed, robot=robot))
+
+    def _court_of(self, robot: str) -> Court:
+        if self._court is None or self._court[0] != robot:
+            self._court = (robot, self._court_for(robot))
+        return self._court[1]
 
     def _spool_full(self) -> bool:
         full = self.spool.size_bytes >= self.spool.max_bytes
@@ -618,49 +661,60 @@ class RobotAgent:
         self._full_logged = full
         return full
 
-    def play_one(self) -> LedgerEntry:
-        """Play the next ball with the adopted version, spool its recording and record its truth in the ledger."""
+    def play_one(self) -> SpooledBall:
+        """Play the next ball on the court with the adopted version, spool its recording and, when the court knows
+        it, record its truth in the ledger.
+
+        Raises
+        ------
+        robot_agent.court.NoBallError
+            When the court saw no ball (its index is used all the same; the owed events wait for the next ball).
+        """
         if self.current is None or self._stroke is None or self.state.robot is None:
             raise RuntimeError("play_one needs an adopted primitive and the robot's name")
         index = self.state.next_ball
         self.state.next_ball = index + 1
         self._save_state()  # an index is used once, even if this process dies mid-ball
         version = self.current
-        lab = self._lab_for(self.state.robot)
-        ball = lab.play(
+        court = self._court_of(self.state.robot)
+        played = court.play(
             self._stroke,
             index=index,
             ball_id=f"{self.state.agent_id}-{self.config.seed}-{index:06d}",
             primitive_version=version.version_id,
             primitive_checksum=version.checksum,
         )
-        start = ball.recorder.events[0].stamp
+        start = played.recorder.events[0].stamp
         for kind, data in self._pending_events:
-            ball.recorder.event(start, kind, data)
+            played.recorder.event(start, kind, data)
         self._pending_events.clear()
-        entry = self.spool.put(ball.recorder.recording(ball.ground_truth), name=ball.ball_id)
-        truth = LedgerEntry(
-            robot=self.state.robot,
-            ball_id=ball.ball_id,
-            sha256=sha256_of(entry.path),
-            primitive_version=version.version_id,
-            true_score=float(ball.true_score),
-            outcome=ball.outcome.to_dict(),
-        )
-        self.ledger.append(truth)
+        entry = self.spool.put(played.recording(), name=played.ball_id)
+        sha256 = sha256_of(entry.path)
+        truth = None
+        if played.truth is not None:
+            truth = LedgerEntry(
+                robot=self.state.robot,
+                ball_id=played.ball_id,
+                sha256=sha256,
+                primitive_version=version.version_id,
+                true_score=played.truth.true_score,
+                outcome=played.truth.outcome,
+            )
+            self.ledger.append(truth)
         self.uploader.wake()
         self.report.played += 1
         logger.info(
             "ball.played",
             extra={
-                "ball_id": ball.ball_id,
+                "ball_id": played.ball_id,
                 "version_id": version.version_id,
-                "true_score": ball.true_score,
-                "aborts": ball.n_aborts,
+                "true_score": None if played.truth is None else played.truth.true_score,
+                "strikes": played.n_strikes,
+                "aborts": played.n_aborts,
                 "spooled": entry.path.name,
             },
         )
-        return truth
+        return SpooledBall(played.ball_id, version.version_id, entry.path, sha256, truth)
 
     # -- the loop ----------------------------------------------------------------------------------------------
 
@@ -688,6 +742,8 @@ class RobotAgent:
                 except SpoolFullError as exc:
                     logger.error("spool.full", extra={"reason": str(exc)})
                     continue
+                except NoBallError as exc:
+                    logger.info("ball.none", extra={"reason": str(exc), "action": "waiting for the next ball"})
                 self.pull(0.0)
                 if config.interval > 0.0:
                     stop.wait(config.interval)

@@ -1,6 +1,7 @@
 """The robot agent's loop against a real server app: play, spool, upload, ledger; adoption between balls; refusal
 by the robot's own safety gate (logged and recorded in the next recording); waiting while nothing is published; a
-withdrawn version; playing on while the server is away and a full spool; and the simulated evaluator."""
+withdrawn version; playing on while the server is away and a full spool; the simulated evaluator; and the agent on
+a real robot's court (docs/agent.md's example, run on doubles of the drivers)."""
 
 from __future__ import annotations
 
@@ -27,15 +28,28 @@ from robot_agent.agent import (
     local_gate_problem,
 )
 from robot_agent.client import EvaluatorClient, RobotClient
+from robot_agent.controller import PrimitiveStroke
 from robot_agent.evaluator import SimulatedEvaluator, outcome_from_dict
 from robot_agent.ledger import GroundTruthLedger
+from robot_agent.sim.lab import LabConfig
 from robot_agent.sim.outcome import rubric_score
 from server import accounts, versions
 from server.audit import CLI
 from server.db import Database
+from server.models import GroundTruth, Stroke
 from server.models import Recording as RecordingRow
-from server.models import Stroke
-from tests.e2e.harness import LiveApp, faster, free_port, lab_primitive, migrated, publish, settings_for, wait_for
+from tests.e2e.harness import (
+    REPO,
+    LiveApp,
+    faster,
+    free_port,
+    lab_primitive,
+    migrated,
+    publish,
+    settings_for,
+    wait_for,
+)
+from tests.robot_agent.hardware import BallMachine, DrivenChair, FollowingArm, ManualClock, lab_geometry
 from tests.server.factories import Team, make_team, write_stroke
 
 
@@ -366,3 +380,69 @@ def test_agents_sharing_a_volume_each_claim_a_directory_of_their_own(tmp_path: P
     assert (again, slot) == (tmp_path / "agent-0", 0)
     lock.release()
     second_lock.release()
+
+
+def test_the_simulated_court_and_another_court_are_not_both_given(tmp_path: Path) -> None:
+    settings = AgentConfig(server="http://x", token="t", spool_dir=tmp_path)
+    with pytest.raises(
+        ValueError, match=r"^lab_config configures the default, simulated court: give it or court_for, not both$"
+    ):
+        RobotAgent(settings, lab_config=LabConfig(), court_for=lambda robot: pytest.fail("no court is built"))
+    assert not (tmp_path / "lock").exists()
+
+
+# --- on a real robot ---------------------------------------------------------------------------------------------
+
+
+def documented_example() -> str:
+    """The code block of docs/agent.md's "On a real robot"."""
+    section = (REPO / "docs" / "agent.md").read_text(encoding="utf-8").split("\n## On a real robot\n", 1)[1]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_documented_hardware_court_plays_spools_and_uploads_without_a_ledger(
+    live: Live, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with live.database.transaction() as session:
+        robot = accounts.create_robot(session, name="wam-hw", actor=CLI)
+        token = accounts.issue_robot_token(session, live.secret, robot, name="robot", actor=CLI).secret
+        robot_id = robot.id
+    version_id = publish(live.database, robot_id, lab_primitive())
+    model = RobotModel.from_urdf()
+    clock = ManualClock()
+    spool = tmp_path / "agent"
+    drivers = {
+        "arm": FollowingArm(clock, PrimitiveStroke(lab_primitive()).ready_positions),
+        "chair": DrivenChair(clock, speed=float(model.velocity_limits[0])),
+        # The machine's first ball leaves after the court's first 10 s wait for one, the second 4 s later.
+        "sensor": BallMachine(clock, first=11.0, period=4.0, balls=2, rng=np.random.default_rng(5)),
+        "clock": clock,
+    }
+    namespace = {
+        **drivers,
+        "config": config(live, spool, token=token, urdf=DEFAULT_URDF, balls=2, explore=False),
+        "geometry": lab_geometry(),
+        "stop": threading.Event(),
+    }
+    with caplog.at_level(logging.INFO, logger="courtside.agent"):
+        exec(compile(documented_example(), "docs/agent.md", "exec"), namespace)
+    report = namespace["report"]
+    assert (report.robot, report.played, report.delivered, report.left, report.rejected) == ("wam-hw", 2, 2, 0, 0)
+    assert report.adopted == [version_id]
+    (none,) = [r for r in caplog.records if r.getMessage() == "ball.none"]
+    assert none.reason == "no ball came within 10 s"  # type: ignore[attr-defined]
+    agent_id = AgentState.load(spool / "agent.json").agent_id
+    stored = live.recordings(robot_id)
+    assert [(ball, version) for ball, _, version in stored] == [  # ball 0 never came
+        (f"{agent_id}-7-000001", version_id),
+        (f"{agent_id}-7-000002", version_id),
+    ]
+    assert not (spool / "ledger.jsonl").exists()
+    with live.database.reading() as session:
+        truths = session.scalar(
+            sa.select(sa.func.count())
+            .select_from(GroundTruth)
+            .join(RecordingRow, RecordingRow.id == GroundTruth.recording_id)
+            .where(RecordingRow.robot_id == robot_id)
+        )
+    assert truths == 0
