@@ -12,18 +12,20 @@ Shared by the server's refinement job, the robot and the experiment, so that all
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from courtside.frames import ARM_JOINT_NAMES
 from courtside.primitive import StrokePrimitive
-from courtside.promp import FitResult, ProMP, RBFBasis, validation
+from courtside.promp import FitResult, ProMP, RBFBasis, WeightPrior, validation
 from courtside.promp.em import DEFAULT_MIN_NOISE_VARIANCE, NoiseModel
 from courtside.promp.model import DEFAULT_MAX_ITER, DEFAULT_TOL, NEff, PriorSpec, resolve_n_eff
-from courtside.safety import SafetyReport, check_primitive
+from courtside.safety import SafetyReport, check_conditioning, check_primitive, feasible_targets
 
 logger = logging.getLogger(__name__)
 
@@ -150,6 +152,59 @@ def fit_primitive(
     return primitive, fit
 
 
+PriorName = Literal["none", "empirical", "hold"]
+"""The priors a refinement request can name (:func:`named_prior`)."""
+HOLD_DOF = 1e6
+"""ν_0 of the ``hold`` prior: a round's strokes (N_eff ≈ 10) move Σ_w by about 10⁻⁵ of the way."""
+
+
+def hold_prior(current: StrokePrimitive, *, dof: float = HOLD_DOF) -> WeightPrior:
+    """An inverse-Wishart prior whose mode is ``current``'s Σ_w, with ``dof`` strokes' worth of belief: the
+    weighted EM moves the mean stroke and leaves the exploration covariance (and so the primitive's ability to be
+    aimed at any hit configuration) where it is."""
+    size = current.promp.n_weights
+    return WeightPrior(scale=(dof + size + 1) * current.promp.weight_cov, dof=dof)
+
+
+def named_prior(name: PriorName, current: StrokePrimitive) -> PriorSpec:
+    """The prior on Σ_w that ``name`` stands for when refining ``current``.
+
+    - ``"none"``: maximum likelihood, the paper's Algorithm 1 as published. With a round's handful of strokes
+      Σ_w collapses onto the few directions they span, and conditioning on a new hit configuration then needs
+      accelerations no arm has (docs/experiment.md).
+    - ``"empirical"``: :meth:`courtside.promp.WeightPrior.empirical` of ``current``'s Σ_w (the reference code's
+      empirical-Bayes prior, ν_0 = P).
+    - ``"hold"``: :func:`hold_prior`.
+    """
+    if name == "none":
+        return None
+    if name == "empirical":
+        return "empirical"
+    if name == "hold":
+        return hold_prior(current)
+    raise ValueError(f"prior must be 'none', 'empirical' or 'hold', got {name!r}")
+
+
+DEFAULT_MIN_FEASIBLE = 0.9
+"""Fraction of the strokes' hit configurations a refined candidate must still reach inside the limits."""
+MAX_CONDITIONING_TARGETS = 200
+"""Hit configurations the conditioning check tries at most (evenly chosen among the strokes)."""
+
+
+def hit_configurations(demos: Sequence[Demonstration]) -> NDArray[np.float64]:
+    """Each demonstration's joint positions at its hit phase (linear interpolation), shape (n, n_dofs); at most
+    :data:`MAX_CONDITIONING_TARGETS`, evenly spaced over the sequence."""
+    chosen = list(demos)
+    if len(chosen) > MAX_CONDITIONING_TARGETS:
+        indices = np.linspace(0, len(chosen) - 1, MAX_CONDITIONING_TARGETS).round().astype(int)
+        chosen = [chosen[i] for i in indices]
+    rows = []
+    for demo in chosen:
+        t = demo.times[0] + demo.hit_phase * (demo.times[-1] - demo.times[0])
+        rows.append([np.interp(t, demo.times, demo.positions[:, j]) for j in range(demo.positions.shape[1])])
+    return np.array(rows, dtype=float)
+
+
 @dataclass(frozen=True, eq=False)
 class RefinementResult:
     """A refined candidate and how it was obtained.
@@ -189,6 +244,9 @@ def refine_primitive(
     upper: ArrayLike,
     velocity_limits: ArrayLike,
     n_sigma: float = 2.0,
+    acceleration_limits: ArrayLike | None = None,
+    min_feasible: float = DEFAULT_MIN_FEASIBLE,
+    condition_cov: float = 1e-6,
 ) -> RefinementResult:
     """One round of Algorithm 1 from ``base`` on scored strokes, followed by the safety gate.
 
@@ -204,6 +262,16 @@ def refine_primitive(
         See :func:`importance_weights` and :meth:`courtside.promp.ProMP.refine`.
     lower, upper, velocity_limits, n_sigma
         The gate's limits (arm joints, rad and rad/s) and band width; see :func:`courtside.safety.check_primitive`.
+    acceleration_limits : array, shape (n_dofs,), optional
+        With them (rad/s²) the gate also checks that the candidate can still be aimed
+        (:func:`courtside.safety.check_conditioning`): conditioned on the hit configurations the strokes reached
+        (each demonstration's positions at its hit phase, at most :data:`MAX_CONDITIONING_TARGETS` of them), its
+        mean stroke must stay inside every limit for at least ``min_feasible`` of them — or for as many as the
+        base's does, where the base does worse than that. Without them, only the band check.
+    min_feasible : float
+        Fraction in [0, 1].
+    condition_cov : float
+        The controller's conditioning variance, rad².
     """
     if not isinstance(base, StrokePrimitive):
         raise ValueError(f"base must be a StrokePrimitive, got {type(base).__name__}")
@@ -226,6 +294,20 @@ def refine_primitive(
     hit_phase = float(alpha @ np.array([demo.hit_phase for demo in demos]))
     primitive = StrokePrimitive(fit.promp, duration, hit_phase, base.joint_names)
     safety = check_primitive(primitive, lower=lower, upper=upper, velocity_limits=velocity_limits, n_sigma=n_sigma)
+    if acceleration_limits is not None:
+        if not 0.0 <= float(min_feasible) <= 1.0:
+            raise ValueError(f"min_feasible must lie in [0, 1], got {min_feasible!r}")
+        targets = hit_configurations(demos)
+        limits = {
+            "lower": lower,
+            "upper": upper,
+            "velocity_limits": velocity_limits,
+            "acceleration_limits": acceleration_limits,
+            "condition_cov": condition_cov,
+        }
+        base_feasible, _, _ = feasible_targets(base, targets, **limits)
+        required = min(math.ceil(float(min_feasible) * len(targets) - 1e-9), int(np.count_nonzero(base_feasible)))
+        safety = safety.with_conditioning(check_conditioning(primitive, targets, required=required, **limits))
     alpha.setflags(write=False)
     logger.info(
         "refinement.refined",

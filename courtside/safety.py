@@ -1,12 +1,18 @@
 """The safety gate: the server runs it before publishing, the robot before adopting, the controller before moving.
 
-Two checks, one report type:
+Three checks:
 
 - :func:`check_primitive` — DESIGN.md §6: the mean and the ±n_sigma trajectories of a stroke primitive, positions
   and velocities at the primitive's duration, stay inside the joint position and velocity limits. The band at each
   phase is mean ± n_sigma · (per-joint marginal standard deviation of the movement Φ_t w).
 - :func:`check_trajectory` — a commanded joint trajectory, before any motion: positions, velocities (given, or by
   finite differences) and accelerations (finite differences of the velocities) against the limits.
+- :func:`check_conditioning` — whether the primitive can still be aimed: conditioned at the hit phase on each of a
+  set of hit configurations (those its strokes reached), the conditioned mean stroke passes through the target
+  (within a tolerance) and passes :func:`check_trajectory`, acceleration included. A primitive whose weight
+  covariance has collapsed onto a few directions passes the band check and yet cannot reach a new hit configuration,
+  or reaches it only with accelerations no arm has; the controller would refuse or miss every such stroke. The
+  refinement gate runs it when given acceleration limits (:func:`courtside.refinement.refine_primitive`).
 
 A NaN or infinite value is always a violation, never a pass. Limits come in as arrays (the robot model lives in
 ``courtside.kinematics``; its arrays are in ``JOINT_NAMES`` order, the chair first, so the arm part is ``[1:]``).
@@ -30,6 +36,8 @@ from courtside.promp import validation
 logger = logging.getLogger(__name__)
 
 Quantity = Literal["position", "velocity", "acceleration"]
+DEFAULT_REACH_TOLERANCE = 0.01
+"""How far a conditioned stroke may pass from its hit configuration, rad (about 1 cm at the racket per joint)."""
 
 
 def _json_number(value: float) -> float | None:
@@ -113,15 +121,68 @@ class SafetyReport:
     n_sigma: float
     n_steps: int
     margins: tuple[JointMargin, ...]
+    conditioning: ConditioningReport | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON values (non-finite numbers become None), as the server stores and the API returns them."""
-        return {
+        data = {
             "ok": self.ok,
             "n_sigma": self.n_sigma,
             "n_steps": self.n_steps,
             "violations": [violation.to_dict() for violation in self.violations],
             "margins": {margin.joint: margin.to_dict() for margin in self.margins},
+        }
+        if self.conditioning is not None:
+            data["conditioning"] = self.conditioning.to_dict()
+        return data
+
+    def with_conditioning(self, conditioning: ConditioningReport) -> SafetyReport:
+        """This report with a conditioning check added: ok only when both pass."""
+        return SafetyReport(
+            self.ok and conditioning.ok, self.violations, self.n_sigma, self.n_steps, self.margins, conditioning
+        )
+
+
+@dataclass(frozen=True)
+class ConditioningReport:
+    """Whether a primitive can still be aimed at the hit configurations it is expected to reach.
+
+    Attributes
+    ----------
+    ok : bool
+        ``n_feasible >= required``.
+    n_targets : int
+        Hit configurations tried.
+    n_feasible : int
+        Those whose conditioned mean stroke is inside every limit.
+    required : int
+        How many must be.
+    violations : tuple of Violation
+        The limit violations of the worst target (the one with the most), empty when none has any.
+    max_reach_error : float
+        The largest distance, over targets and joints, between a target and the conditioned mean stroke at the hit
+        phase, rad (a covariance with no variance where the target lies cannot bend the stroke to it).
+    """
+
+    ok: bool
+    n_targets: int
+    n_feasible: int
+    required: int
+    violations: tuple[Violation, ...]
+    max_reach_error: float = 0.0
+
+    @property
+    def feasible_fraction(self) -> float:
+        return self.n_feasible / self.n_targets if self.n_targets else 1.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "ok": self.ok,
+            "n_targets": self.n_targets,
+            "n_feasible": self.n_feasible,
+            "required": self.required,
+            "violations": [violation.to_dict() for violation in self.violations],
+            "max_reach_error": _json_number(self.max_reach_error),
         }
 
 
@@ -243,6 +304,115 @@ def check_trajectory(
         for name, p, v, a in zip(names, position[1], velocity[1], acceleration[1], strict=True)
     )
     return _report(position[0] + velocity[0] + acceleration[0], 0.0, stamps.size, margins, "trajectory")
+
+
+def feasible_targets(
+    primitive: StrokePrimitive,
+    targets: ArrayLike,
+    *,
+    lower: ArrayLike,
+    upper: ArrayLike,
+    velocity_limits: ArrayLike,
+    acceleration_limits: ArrayLike,
+    condition_cov: float = 1e-6,
+    n_steps: int = 200,
+    reach_tolerance: float = DEFAULT_REACH_TOLERANCE,
+) -> tuple[NDArray[np.bool_], tuple[Violation, ...], float]:
+    """Which hit configurations the primitive's conditioned mean stroke reaches inside every limit.
+
+    Parameters
+    ----------
+    primitive : StrokePrimitive
+    targets : array, shape (n_targets, n_dofs)
+        Hit configurations (rad, ``primitive.joint_names`` order), each a conditioning on the hit phase.
+    lower, upper, velocity_limits, acceleration_limits : arrays, shape (n_dofs,)
+        The arm's limits.
+    condition_cov : float
+        Observation variance of the hit configuration, rad² (the controller's default, 1e-6).
+    n_steps : int
+        Samples of the stroke at the primitive's duration, >= 2.
+    reach_tolerance : float
+        How far (rad, on any joint) the conditioned mean may pass from the target at the hit phase.
+
+    Returns
+    -------
+    feasible : bool array, shape (n_targets,)
+        Reached within ``reach_tolerance`` and inside every limit.
+    worst : tuple of Violation
+        The limit violations of the target with the most of them (empty when none has any).
+    max_reach_error : float
+        The largest miss over targets, rad.
+    """
+    if not isinstance(primitive, StrokePrimitive):
+        raise ValueError(f"primitive must be a StrokePrimitive, got {type(primitive).__name__}")
+    promp = primitive.promp
+    points = validation.float_array(targets, "targets", ndim=2)
+    if points.shape[1] != promp.n_dofs:
+        raise ValueError(f"targets must have {promp.n_dofs} columns (one per joint), got {points.shape[1]}")
+    n_steps = validation.count(n_steps, "n_steps", minimum=2)
+    condition_cov = validation.non_negative_float(condition_cov, "condition_cov")
+    reach_tolerance = validation.non_negative_float(reach_tolerance, "reach_tolerance")
+    phases = np.linspace(0.0, 1.0, n_steps)
+    hit = np.array([primitive.hit_phase])
+    max_reach_error = 0.0
+    times = phases * primitive.duration
+    feasible = np.zeros(len(points), dtype=bool)
+    worst: tuple[Violation, ...] = ()
+    for i, target in enumerate(points):
+        aimed = promp.condition(primitive.hit_phase, target, cov=condition_cov, duration=primitive.duration)
+        positions, velocities = aimed.mean_trajectory(phases, duration=primitive.duration)
+        at_hit, _ = aimed.mean_trajectory(hit, duration=primitive.duration)
+        miss = float(np.max(np.abs(at_hit[0] - target)))
+        max_reach_error = max(max_reach_error, miss)
+        report = check_trajectory(
+            times,
+            positions,
+            lower=lower,
+            upper=upper,
+            velocity_limits=velocity_limits,
+            acceleration_limits=acceleration_limits,
+            velocities=velocities,
+            joint_names=primitive.joint_names,
+        )
+        feasible[i] = report.ok and miss <= reach_tolerance
+        if len(report.violations) > len(worst):
+            worst = report.violations
+    return feasible, worst, max_reach_error
+
+
+def check_conditioning(
+    primitive: StrokePrimitive,
+    targets: ArrayLike,
+    *,
+    lower: ArrayLike,
+    upper: ArrayLike,
+    velocity_limits: ArrayLike,
+    acceleration_limits: ArrayLike,
+    required: int,
+    condition_cov: float = 1e-6,
+    n_steps: int = 200,
+    reach_tolerance: float = DEFAULT_REACH_TOLERANCE,
+) -> ConditioningReport:
+    """:func:`feasible_targets`, passed when at least ``required`` targets are feasible."""
+    feasible, worst, max_reach_error = feasible_targets(
+        primitive,
+        targets,
+        lower=lower,
+        upper=upper,
+        velocity_limits=velocity_limits,
+        acceleration_limits=acceleration_limits,
+        condition_cov=condition_cov,
+        n_steps=n_steps,
+        reach_tolerance=reach_tolerance,
+    )
+    required = validation.count(required, "required", minimum=0)
+    n_feasible = int(np.count_nonzero(feasible))
+    report = ConditioningReport(n_feasible >= required, len(feasible), n_feasible, required, worst, max_reach_error)
+    logger.info(
+        "safety.conditioning",
+        extra={"ok": report.ok, "n_targets": report.n_targets, "n_feasible": n_feasible, "required": required},
+    )
+    return report
 
 
 def _report(
