@@ -413,6 +413,13 @@ class RefineRequest(_Request):
         default=1e-4, gt=0, allow_inf_nan=False, description="Convergence threshold on the log-likelihood change."
     )
     n_sigma: float = Field(default=2.0, gt=0, le=10, description="The safety gate checks mean ± n_sigma σ.")
+    prior: Literal["none", "empirical", "hold"] = Field(
+        default="hold",
+        description=(
+            "Prior on the weight covariance Σ_w: 'none' (maximum likelihood, the paper's Algorithm 1), 'empirical' "
+            "(the reference code's empirical-Bayes prior from the base's Σ_w) or 'hold' (Σ_w kept, the mean moves)."
+        ),
+    )
 
     @field_validator("stroke_ids")
     @classmethod

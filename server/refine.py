@@ -22,7 +22,7 @@ import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
 from courtside.primitive import StrokePrimitive
-from courtside.refinement import Demonstration, RefinementResult, refine_primitive
+from courtside.refinement import Demonstration, RefinementResult, named_prior, refine_primitive
 from courtside.schemas import RefineRequest
 from server import audit, versions
 from server.audit import WORKER, Actor
@@ -131,19 +131,23 @@ def run_refinement(context: JobContext) -> RefineOutcome:
         mean_reward=float(rewards.mean()),
     )
     base_primitive = StrokePrimitive.from_json(document)
-    lower, upper, velocity = versions.limits_for(robot_model(urdf), tuple(base_primitive.joint_names))
+    model = robot_model(urdf)
+    lower, upper, velocity = versions.limits_for(model, tuple(base_primitive.joint_names))
+    columns = [model.joint_names.index(name) for name in base_primitive.joint_names]
     result = refine_primitive(
         base_primitive,
         demos,
         rewards,
         beta=request.beta,
         n_eff=request.n_eff,
+        prior=named_prior(request.prior, base_primitive),
         max_iter=request.max_iter,
         tol=request.tol,
         lower=lower,
         upper=upper,
         velocity_limits=velocity,
         n_sigma=request.n_sigma,
+        acceleration_limits=model.acceleration_limits[columns],  # and the candidate can still be aimed
     )
     context.log(
         "refine.fitted",

@@ -26,7 +26,16 @@ from server.web.session import OperatorForm, OperatorPage, WebSession
 
 router = APIRouter(route_class=PageRoute, include_in_schema=False)
 JOB_PAGE_SIZE = 50
-DEFAULTS = {"beta": "1", "n_eff": "n", "n_eff_value": "", "max_iter": "20", "n_sigma": "2", "strokes": "all", "ids": ""}
+DEFAULTS = {
+    "beta": "1",
+    "prior": "hold",
+    "n_eff": "n",
+    "n_eff_value": "",
+    "max_iter": "20",
+    "n_sigma": "2",
+    "strokes": "all",
+    "ids": "",
+}
 
 
 def _form_context(request: Request, web: WebSession, robot: int | None, base: int | None) -> dict[str, Any]:
@@ -72,6 +81,7 @@ def refine(
     ids: Annotated[str, Form(max_length=20_000)] = "",
     beta: Annotated[str, Form(max_length=32)] = "1",
     n_eff: Annotated[str, Form(pattern="^(n|kish|value)$")] = "n",
+    prior: Annotated[str, Form(pattern="^(none|empirical|hold)$")] = "hold",
     n_eff_value: Annotated[str, Form(max_length=32)] = "",
     max_iter: Annotated[str, Form(max_length=8)] = "20",
     n_sigma: Annotated[str, Form(max_length=32)] = "2",
@@ -79,6 +89,7 @@ def refine(
     values = {
         "beta": beta,
         "n_eff": n_eff,
+        "prior": prior,
         "n_eff_value": n_eff_value,
         "max_iter": max_iter,
         "n_sigma": n_sigma,
@@ -99,6 +110,7 @@ def refine(
                 stroke_ids=chosen,
                 beta=beta,
                 n_eff=n_eff_value if n_eff == "value" else n_eff,
+                prior=prior,
                 max_iter=max_iter,
                 n_sigma=n_sigma,
             )

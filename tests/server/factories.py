@@ -36,8 +36,9 @@ from server.audit import CLI
 from server.db import Database
 
 RATE = 250.0
-SWING = np.array([0.6, 0.35, 0.25, -0.45, 0.15, 0.3, 0.25])
-"""Swing amplitude of each arm joint over the stroke, rad."""
+SWING = np.array([0.42, 0.245, 0.175, -0.315, 0.105, 0.21, 0.175])
+"""Swing amplitude of each arm joint over the stroke, rad: small enough that a primitive fitted to a few such strokes
+can be aimed at their hit configurations within the arm's acceleration limits (the refinement gate checks it)."""
 T0 = 1_750_000_000.0
 """Wall-clock start of synthetic recordings, s."""
 
