@@ -32,6 +32,27 @@ def _work(api: Stack) -> None:
     assert Worker(api.database, api.settings, name="test").run_once() is True
 
 
+def test_the_prior_decides_whether_the_exploration_covariance_moves(api: Stack) -> None:
+    """``hold`` (the default) keeps the base's Σ_w and moves the mean; ``none`` (the paper's M-step) refits Σ_w to the
+    few strokes; both candidates carry the gate's aiming check."""
+    base_id, _ = _scored_strokes(api)
+    base = StrokePrimitive.from_document(api.operator.get(f"/api/v1/primitives/{base_id}").json()["parameters"])
+    candidates = {}
+    for prior in ("hold", "none"):
+        body = {"base_version_id": base_id} if prior == "hold" else {"base_version_id": base_id, "prior": prior}
+        job = api.operator.post("/api/v1/jobs/refine", json=body).json()
+        assert job["payload"]["prior"] == prior
+        _work(api)
+        done = api.operator.get(f"/api/v1/jobs/{job['id']}").json()
+        version = api.operator.get(f"/api/v1/primitives/{done['result']['version_id']}").json()
+        assert version["safety"]["conditioning"]["n_targets"] == len(SCORES)
+        candidates[prior] = StrokePrimitive.from_document(version["parameters"]).promp
+    scale = np.abs(base.promp.weight_cov).max()
+    assert np.abs(candidates["hold"].weight_cov - base.promp.weight_cov).max() < 1e-3 * scale
+    assert np.abs(candidates["none"].weight_cov - base.promp.weight_cov).max() > 0.1 * scale
+    assert np.abs(candidates["hold"].weight_mean - base.promp.weight_mean).max() > 1e-3
+
+
 def test_a_refinement_makes_a_candidate_with_its_dataset_fit_and_safety(api: Stack) -> None:
     base_id, ids = _scored_strokes(api)
     api.evaluator(1).put(f"/api/v1/strokes/{ids[0]}/score", json={"score": 1})  # stroke 0: mean of 0 and 1
@@ -107,6 +128,11 @@ def test_requests_that_cannot_be_refined_are_refused_with_a_reason(api: Stack) -
             {"base_version_id": base_id, "stroke_ids": [ids[0]]},
             422,
             "body.stroke_ids: a refinement needs at least 2 strokes",
+        ),
+        (
+            {"base_version_id": base_id, "prior": "strong"},
+            422,
+            "body.prior: Input should be 'none', 'empirical' or 'hold'",
         ),
         (
             {"base_version_id": base_id, "n_eff": -1},

@@ -233,12 +233,17 @@ def test_the_refinement_form_explains_bad_input_and_queues_the_job(
     assert "stroke ids must be whole numbers separated by commas or spaces" in garbled.text
     wrong = client.post("/operator/refine", data={**form, "strokes": "listed", "ids": f"{scored} {unscored}"})
     assert f"strokes [{unscored}] are not scored strokes executed with version" in wrong.text
-    queued = client.post("/operator/refine", data={**form, "beta": "2.5", "n_eff": "kish", "max_iter": "7"})
+    bad_prior = client.post("/operator/refine", data={**form, "prior": "strong"})
+    assert bad_prior.status_code == 422
+    queued = client.post(
+        "/operator/refine", data={**form, "beta": "2.5", "n_eff": "kish", "max_iter": "7", "prior": "empirical"}
+    )
     assert queued.status_code == 303
     job_id = int(queued.headers["location"].rsplit("/", 1)[1])
     job = populated.rows("SELECT kind, status, payload FROM jobs WHERE id = :i", i=job_id)[0]
     assert (job.kind, job.status) == ("refine", "queued")
     assert '"beta": 2.5' in job.payload and '"n_eff": "kish"' in job.payload and '"max_iter": 7' in job.payload
+    assert '"prior": "empirical"' in job.payload
     fragment = client.get(f"/operator/jobs/{job_id}?fragment=1").text
     assert fragment.lstrip().startswith('<div class="job-status" data-status="queued">') and "<html" not in fragment
     assert "waiting for a worker" in client.get(f"/operator/jobs/{job_id}").text
