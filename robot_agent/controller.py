@@ -170,6 +170,12 @@ class AimedStroke(Protocol):
         """Positions (n, 7), rad, and velocities (n, 7), rad/s, at the phases (n,) of the stroke."""
         ...
 
+    @property
+    def weight_deviation(self) -> NDArray[np.float64] | None:
+        """After :meth:`trajectory` drew a sample: the sampled ProMP weights minus the conditioned mean weights
+        (what exploration added, in weight space); None for a mean stroke or a stroke that is not a ProMP."""
+        ...
+
 
 class Stroke(Protocol):
     """A stroke the controller can aim: a ProMP (:class:`PrimitiveStroke`) or the engineered base stroke."""
@@ -199,12 +205,13 @@ class Stroke(Protocol):
         ...
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class _AimedPrimitive:
     promp: ProMP
     duration: float
     sampled: bool
     start: NDArray[np.float64]
+    weight_deviation: NDArray[np.float64] | None = None
 
     def trajectory(
         self, phases: NDArray[np.float64], rng: np.random.Generator
@@ -212,6 +219,7 @@ class _AimedPrimitive:
         promp = self.promp
         if self.sampled:
             weights = promp.sample_weights(1, rng=rng)[0]
+            self.weight_deviation = weights - promp.weight_mean
             return promp.trajectory_from_weights(weights, phases, duration=self.duration)
         return promp.mean_trajectory(phases, duration=self.duration)
 
@@ -722,6 +730,7 @@ class StrokeController:
             accelerations=_differentiate(velocities, period),
         )
         sampled = bool(plan.aimed.sampled)
+        deviation = plan.aimed.weight_deviation if sampled else None
         if not self._safe(trajectory, now, "stroke"):
             self.plan = None
             return
@@ -739,6 +748,7 @@ class StrokeController:
                 "late": start - plan.strike_start,
                 "hit_positions": plan.hit_positions.tolist(),
                 "chair_target": plan.chair_target,
+                **({} if deviation is None else {"weight_deviation": deviation.tolist()}),
             },
         )
         self._transition(ControllerState.STRIKING, now, "strike time")

@@ -126,6 +126,7 @@ class AimedEngineeredStroke:
     duration: float
     racket_speed: float
     sampled: bool = False
+    weight_deviation: None = None
 
     def trajectory(
         self, phases: NDArray[np.float64], rng: np.random.Generator

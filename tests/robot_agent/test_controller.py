@@ -241,7 +241,7 @@ def test_a_ball_takes_the_controller_through_every_state_and_the_racket_meets_it
     (strike,) = rig.log.of("strike")
     # The stroke starts hit_phase × duration before the predicted arrival, on the control grid.
     assert strike["start_time"] == pytest.approx(crossing.time - primitive.hit_phase * primitive.duration, abs=0.005)
-    assert strike["sampled"] is False
+    assert strike["sampled"] is False and "weight_deviation" not in strike
     # A perfect arm puts the racket centre on the ball's true crossing at its arrival time.
     commands = rig.arm.commands
     at_hit = min(commands, key=lambda c: abs(c.stamp - crossing.time))
@@ -324,7 +324,22 @@ def test_exploration_draws_one_sample_per_ball_from_its_generator(
         rig.controller.run_until(crossing.time + 0.3)
         (strike,) = rig.log.of("strike")
         assert strike["sampled"] is True
-        return np.array([c.positions for c in rig.arm.commands if c.stamp >= strike["start_time"]])
+        commands = [c for c in rig.arm.commands if c.stamp >= strike["start_time"] - 1e-9]
+        # The strike records what exploration added in weight space: the conditioned mean plus it is the stroke
+        # commanded once the blend from the ready pose is over.
+        deviation = np.array(strike["weight_deviation"])
+        assert deviation.shape == (primitive.promp.n_weights,)
+        aimed = primitive.promp.condition(
+            primitive.hit_phase, np.array(strike["hit_positions"]), cov=1e-6, duration=primitive.duration
+        )
+        late = [c for c in commands if strike["start_time"] + 0.8 * primitive.duration >= c.stamp]
+        late = late[len(late) // 2 :]
+        phases = np.array([(c.stamp - strike["start_time"]) / primitive.duration for c in late])
+        expected, _ = primitive.promp.trajectory_from_weights(
+            aimed.weight_mean + deviation, phases, duration=primitive.duration
+        )
+        assert np.array([c.positions for c in late]) == pytest.approx(expected, abs=1e-9)
+        return np.array([c.positions for c in commands])
 
     first, again, other = stroke_commands(1), stroke_commands(1), stroke_commands(2)
     assert np.array_equal(first, again)
