@@ -247,6 +247,7 @@ def refine_primitive(
     acceleration_limits: ArrayLike | None = None,
     min_feasible: float = DEFAULT_MIN_FEASIBLE,
     condition_cov: float = 1e-6,
+    targets: ArrayLike | None = None,
 ) -> RefinementResult:
     """One round of Algorithm 1 from ``base`` on scored strokes, followed by the safety gate.
 
@@ -272,6 +273,10 @@ def refine_primitive(
         Fraction in [0, 1].
     condition_cov : float
         The controller's conditioning variance, rad².
+    targets : array, shape (n, n_dofs), optional
+        The hit configurations to check instead of the strokes' own. A candidate fitted to a few strokes reaches
+        those strokes' configurations by construction; configurations it was not fitted to (earlier strokes of
+        the robot, from other versions) show whether it can be aimed at the next ball.
     """
     if not isinstance(base, StrokePrimitive):
         raise ValueError(f"base must be a StrokePrimitive, got {type(base).__name__}")
@@ -297,7 +302,7 @@ def refine_primitive(
     if acceleration_limits is not None:
         if not 0.0 <= float(min_feasible) <= 1.0:
             raise ValueError(f"min_feasible must lie in [0, 1], got {min_feasible!r}")
-        targets = hit_configurations(demos)
+        targets = hit_configurations(demos) if targets is None else validation.float_array(targets, "targets", ndim=2)
         limits = {
             "lower": lower,
             "upper": upper,
