@@ -1,0 +1,749 @@
+"""The refinement experiment: the paper's Table 2 in the simulated lab, with the simulated evaluator.
+
+From the base primitive (fitted, as ``courtside-server primitives fit`` fits it, to demonstrations of the
+engineered stroke recorded in the simulated lab), Algorithm 1 runs in rounds: the robot plays ``--round-size``
+balls with the current version, exploring (each stroke a sample of the conditioned ProMP); the simulated evaluator
+scores them (the ground-truth rubric level, reported as a neighbouring level with probability ``--confusion``); the
+strokes are segmented as the server segments them; ``courtside.refinement.refine_primitive`` — the function the
+server's refinement job calls, with the job's defaults (20 EM iterations, tol 1e-4) and the robot's limits — refines
+the current version from all scored strokes executed with it; the candidate is published (becomes the current
+version) only if it passes the safety gate. After 0, 20, 50 and 100 scored trajectories the current version is
+evaluated on ``--eval-balls`` fresh balls with its conditioned mean (no exploration), scored exactly.
+
+The loop runs in-process, without HTTP: the same functions the server and the robot use, minus the transport
+(the end-to-end test covers the transport). Randomness: the lab's seed and each ball's index give the ball, its
+noise, the exploration draw and the evaluator's confusion; every variant of a seed meets the same training and
+evaluation balls, so differences between variants and against the base are paired. Seeds vary all of that; the base
+primitive is the same for all (one product, one base).
+
+Variants: the paper's (β = 1, N_eff = N) and β = 3 and 10; N_eff = Kish's 1/Σα² (with and without the empirical
+prior, where N_eff matters); and any variant of ours, labelled as such (``VARIANTS``).
+
+    .venv/bin/python bench/refinement_curve.py            # 3 seeds, all variants (see --help; ~30-60 min on 2 cores)
+    .venv/bin/python bench/refinement_curve.py --quick    # a smoke run of the whole pipeline (~3-5 min)
+
+Prints the table in the paper's layout, the comparison of variants and the diagnostics (what the weights, the
+covariance and exploration do), writes an SVG learning curve to bench/out/, and ends with one JSON line.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: 7-joint matrices, two cores shared
+
+import argparse
+import hashlib
+import json
+import logging
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from courtside.bags import EVENT_STRIKE, Recording
+from courtside.demonstrations import demonstration_from_recording, load_demonstrations
+from courtside.kinematics import RobotModel
+from courtside.primitive import StrokePrimitive
+from courtside.promp import WeightPrior
+from courtside.refinement import (
+    MAX_CONDITIONING_TARGETS,
+    Demonstration,
+    fit_primitive,
+    hit_configurations,
+    hold_prior,
+    importance_weights,
+    kish_effective_sample_size,
+    refine_primitive,
+)
+from courtside.rubric import SCORES, performance
+from courtside.safety import check_primitive
+from courtside.segment import SegmentationError
+
+OUT = Path(__file__).resolve().parent / "out" / "refinement_curve"
+EVAL_OFFSET = 1_000_000
+"""Evaluation balls have indices from here on, training balls from 0: the two never meet."""
+JOB_MAX_ITER = 20
+JOB_TOL = 1e-4
+"""The server's refinement job defaults (``courtside.schemas.RefineRequest``)."""
+MAX_BALLS_FACTOR = 1.5
+"""A variant stops after this many times its last checkpoint in balls played, scored or not: strokes the controller
+aborts (a commanded trajectory beyond the limits is never executed) are not segmentable, the server refuses their
+recordings, and a version whose strokes mostly abort would never reach its checkpoint."""
+PAPER = {"hit_rate": (0.60, 0.40, 0.50), "success_rate": (0.40, 0.40, 0.40), "average_reward": (0.75, 0.85, 0.85)}
+"""The paper's Table 2 at 0 (base), 20 and 50 trajectories, 10 balls each."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One way of running Algorithm 1.
+
+    Attributes
+    ----------
+    name : str
+    beta : float
+        Softmax temperature of the importance weights.
+    n_eff : str
+        ``"n"`` or ``"kish"``.
+    prior : str or None
+        ``None`` (the server's job), ``"empirical"`` (the reference code's empirical-Bayes prior on Σ_w) or
+        ``"hold"`` (ours: an inverse-Wishart prior with ν_0 = 10⁶ whose mode is the current version's Σ_w, so the
+        weighted EM moves the mean and leaves the exploration covariance where it is).
+    source : str
+        ``"measured"``: the strokes as the server segments them, from the measured joint states (the paper's);
+        ``"deconditioned"`` (ours): the stroke the robot commanded (``/joint_commands`` from the ``strike`` event's
+        start for the primitive's duration, on the primitive's own phase), with the conditioning on that ball's
+        hit configuration taken out again — τ − μ_c + μ, μ_c the mean conditioned at the ``strike`` event's
+        ``hit_positions`` — so that what is refitted is the exploration around the primitive, not where the ball
+        happened to be. ``"weights"`` (ours): exactly that, without the blend from the ready pose or the arm's
+        tracking: the stroke Φ(μ + δ) of the primitive's mean weights plus the exploration the ``strike`` event
+        records (``weight_deviation``, the sampled weights minus the conditioned mean's).
+    origin : str
+        ``"paper"`` for the published method and its parameter choices, ``"ours"`` for a variant of ours.
+    gate : str
+        ``"bands"``: the gate checks the mean ± 2σ positions and velocities (DESIGN.md §6); ``"aim"`` (ours, the
+        server's gate): also that the candidate can still be aimed at the hit configurations its strokes reached
+        (``courtside.safety.check_conditioning``).
+    """
+
+    name: str
+    beta: float
+    n_eff: str = "n"
+    prior: str | None = None
+    source: str = "measured"
+    origin: str = "paper"
+    gate: str = "bands"
+
+
+VARIANTS = {
+    "b1": Variant("b1", 1.0),
+    "b3": Variant("b3", 3.0),
+    "b10": Variant("b10", 10.0),
+    "b3-prior": Variant("b3-prior", 3.0, "n", "empirical"),
+    "b3-prior-kish": Variant("b3-prior-kish", 3.0, "kish", "empirical"),
+    "ours-hold": Variant("ours-hold", 3.0, "n", "hold", "measured", "ours"),
+    "ours-decond": Variant("ours-decond", 1.0, "n", "hold", "deconditioned", "ours"),
+    "ours-weights": Variant("ours-weights", 1.0, "n", "hold", "weights", "ours", "aim"),
+    "ours-measured": Variant("ours-measured", 1.0, "n", "hold", "measured", "ours", "aim"),
+    "b1-aim": Variant("b1-aim", 1.0, origin="ours", gate="aim"),
+}
+"""``ours-weights`` is what the server's refinement job does by default (β = 1, N_eff = N, prior ``hold``, strokes
+from their recorded exploration, the aiming gate); ``ours-measured`` the same from the measured strokes."""
+MAIN = "b1"
+
+
+@dataclass(frozen=True)
+class Plan:
+    seeds: tuple[int, ...]
+    round_size: int
+    checkpoints: tuple[int, ...]
+    eval_balls: int
+    confusion: float
+    variants: tuple[str, ...]
+    full_curve: tuple[str, ...]
+    demos: int
+    demo_seed: int
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The base primitive
+
+
+def source_digest() -> str:
+    """12 hex digits of the sha256 of the code that records demonstrations (the cache is per version of it)."""
+    root = Path(__file__).resolve().parents[1]
+    digest = hashlib.sha256()
+    for path in sorted(
+        [*root.glob("robot_agent/**/*.py"), *root.glob("courtside/**/*.py"), *root.glob("courtside/assets/*")]
+    ):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:12]
+
+
+def base_primitive(plan: Plan, model: RobotModel) -> tuple[StrokePrimitive, dict[str, Any]]:
+    """Demonstrations recorded in the simulated lab (cached in bench/out) and the base primitive fitted to them
+    with the server's ``primitives fit`` defaults (10 basis functions, 100 EM iterations)."""
+    from robot_agent.stroke import generate_demonstrations
+
+    directory = OUT / f"demos-seed{plan.demo_seed}-n{plan.demos}-{source_digest()}"
+    if not (directory / ".complete").exists():
+        partial = directory.with_name(directory.name + ".partial")
+        if partial.exists():
+            for path in partial.iterdir():
+                path.unlink()
+        generate_demonstrations(partial, count=plan.demos, seed=plan.demo_seed)
+        (partial / ".complete").write_text("")
+        partial.rename(directory)
+    demos = load_demonstrations([directory], model=model)
+    primitive, fit = fit_primitive(demos, n_basis=10, max_iter=100)
+    identity = n_eff_difference(primitive, demos, model)
+    gate = check_primitive(
+        primitive, lower=model.lower[1:], upper=model.upper[1:], velocity_limits=model.velocity_limits[1:]
+    )
+    info = {
+        "demonstrations": len(demos),
+        "demo_seed": plan.demo_seed,
+        "em_iterations": fit.n_iterations,
+        "gate_ok": gate.ok,
+        "gate_violations": [
+            f"{v.joint} {v.quantity} {v.value:.3f} vs {v.limit:.3f} at phase {v.phase:.2f}" for v in gate.violations
+        ],
+        "checksum": primitive.checksum,
+        "n_eff_n_vs_kish_max_difference": identity,
+    }
+    return primitive, info
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Playing
+
+
+class Lab:
+    """The simulated lab of one seed, with the simulated evaluator's confusion."""
+
+    def __init__(self, seed: int, confusion: float, model: RobotModel) -> None:
+        from robot_agent.sim.outcome import GroundTruthScorer
+        from robot_agent.sim.world import SimulatedLab
+
+        self.model = model
+        self.lab = SimulatedLab(seed=seed, model=model, scorer=GroundTruthScorer(confusion=confusion))
+        self._limits = (model.lower, model.upper, model.velocity_limits)
+
+    def _violates(self, ball: Any) -> bool:
+        """Whether any commanded set point of the ball left the joint position or velocity limits."""
+        commands = ball.recorder.recording().joint_commands
+        if commands is None:
+            return False
+        lower, upper, speed = (limit[1:] for limit in self._limits)
+        q, v = commands.positions[:, 1:], commands.velocities[:, 1:]
+        return bool(np.any(q < lower - 1e-9) or np.any(q > upper + 1e-9) or np.any(np.abs(v) > speed + 1e-9))
+
+    def play(self, primitive: StrokePrimitive, index: int, *, explore: bool) -> Any:
+        from robot_agent.controller import PrimitiveStroke
+
+        return self.lab.play(PrimitiveStroke(primitive, explore=explore), index=index)
+
+    def evaluate(self, primitive: StrokePrimitive, n_balls: int) -> dict[str, Any]:
+        """True scores of the conditioned mean on the evaluation balls."""
+        scores, aborts, violations = [], 0, 0
+        for k in range(n_balls):
+            ball = self.play(primitive, EVAL_OFFSET + k, explore=False)
+            scores.append(float(ball.true_score))
+            aborts += int(ball.n_aborts > 0)
+            violations += int(self._violates(ball))
+        return {"scores": scores, "aborts": aborts, "violations": violations}
+
+
+@dataclass
+class Stroke:
+    demo: Demonstration | None
+    measured: Demonstration | None
+    score: float
+    true_score: float
+    aborted: bool
+    violated: bool
+
+
+def deconditioned(recording: Recording, primitive: StrokePrimitive, condition_cov: float) -> Demonstration | None:
+    """The commanded stroke with its ball's conditioning removed (see ``Variant.source``), or None without one."""
+    strike = recording.first_event(EVENT_STRIKE)
+    commands = recording.joint_commands
+    if strike is None or commands is None:
+        return None
+    start, duration = float(strike.data["start_time"]), float(strike.data["duration"])
+    inside = (commands.stamps >= start - 1e-9) & (commands.stamps <= start + duration + 1e-9)
+    if np.count_nonzero(inside) < 10:
+        return None
+    phases = np.clip((commands.stamps[inside] - start) / duration, 0.0, 1.0)
+    executed = commands.positions[inside][:, 1:]
+    promp = primitive.promp
+    hit = np.asarray(strike.data["hit_positions"], dtype=float)
+    conditioned = promp.condition(primitive.hit_phase, hit, cov=condition_cov, duration=primitive.duration)
+    mean, _ = promp.mean_trajectory(phases, duration=primitive.duration)
+    mean_c, _ = conditioned.mean_trajectory(phases, duration=primitive.duration)
+    keep = np.concatenate(([True], np.diff(phases) > 0.0))
+    return Demonstration(phases[keep] * duration, (executed - mean_c + mean)[keep], primitive.hit_phase)
+
+
+def from_weights(recording: Recording, primitive: StrokePrimitive, n_steps: int = 100) -> Demonstration | None:
+    """The explored stroke in weight space (see ``Variant.source``), or None for a stroke that drew no sample."""
+    strike = recording.first_event(EVENT_STRIKE)
+    if strike is None or "weight_deviation" not in strike.data:
+        return None
+    promp = primitive.promp
+    weights = promp.weight_mean + np.asarray(strike.data["weight_deviation"], dtype=float)
+    phases = np.linspace(0.0, 1.0, n_steps)
+    positions, _ = promp.trajectory_from_weights(weights, phases, duration=primitive.duration)
+    return Demonstration(phases * primitive.duration, positions, primitive.hit_phase)
+
+
+def train_round(lab: Lab, primitive: StrokePrimitive, indices: Sequence[int], *, source: str) -> list[Stroke]:
+    from robot_agent.controller import PrimitiveStroke
+
+    condition_cov = PrimitiveStroke(primitive).condition_cov
+    strokes = []
+    for index in indices:
+        ball = lab.play(primitive, index, explore=True)
+        recording = ball.recorder.recording()
+        try:
+            measured: Demonstration | None = demonstration_from_recording(recording, model=lab.model)  # the server's
+        except SegmentationError:
+            measured = None  # the server refuses such a recording (422): it is never scored
+        demo = measured
+        if demo is not None and source == "deconditioned":
+            demo = deconditioned(recording, primitive, condition_cov)
+        elif demo is not None and source == "weights":
+            demo = from_weights(recording, primitive)
+        strokes.append(
+            Stroke(demo, measured, float(ball.score), float(ball.true_score), ball.n_aborts > 0, lab._violates(ball))
+        )
+    return strokes
+
+
+def prior_for(variant: Variant, current: StrokePrimitive) -> WeightPrior | str | None:
+    """The prior the variant refines with (``hold``: ``courtside.refinement.hold_prior``, ν_0 = 10⁶)."""
+    if variant.prior != "hold":
+        return variant.prior
+    return hold_prior(current)
+
+
+def mean_change(a: StrokePrimitive, b: StrokePrimitive) -> float:
+    """Largest difference between the two mean strokes over phase, rad."""
+    z = np.linspace(0.0, 1.0, 100)
+    return float(np.max(np.abs(a.promp.mean_trajectory(z)[0] - b.promp.mean_trajectory(z)[0])))
+
+
+def spread(primitive: StrokePrimitive) -> float:
+    """Mean over phase and joints of the movement's standard deviation, rad."""
+    return float(np.mean(primitive.promp.distribution(np.linspace(0.0, 1.0, 50)).position_std))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# One seed
+
+
+def n_eff_difference(primitive: StrokePrimitive, demos: Sequence[Demonstration], model: RobotModel) -> dict[str, float]:
+    """Largest difference of μ_w and Σ_w between N_eff = N and N_eff = Kish, without and with the empirical prior
+    (the same demonstrations, rubric rewards drawn at random, β = 3). Without a prior every M-step update is a
+    ratio of N_eff-weighted sums, so N_eff cannot matter beyond rounding; with a prior it sets how much the data
+    weigh against it."""
+    rewards = np.random.default_rng(7).choice(np.array(SCORES), size=len(demos))
+    options = {"lower": model.lower[1:], "upper": model.upper[1:], "velocity_limits": model.velocity_limits[1:]}
+    options |= {"beta": 3.0, "max_iter": JOB_MAX_ITER, "tol": JOB_TOL}
+    differences = {}
+    for prior in (None, "empirical"):
+        n = refine_primitive(primitive, demos, rewards, n_eff="n", prior=prior, **options).primitive.promp
+        kish = refine_primitive(primitive, demos, rewards, n_eff="kish", prior=prior, **options).primitive.promp
+        differences[str(prior)] = float(
+            max(np.abs(n.weight_mean - kish.weight_mean).max(), np.abs(n.weight_cov - kish.weight_cov).max())
+        )
+    return differences
+
+
+def run_base(seed: int, plan: Plan, primitive: StrokePrimitive) -> dict[str, Any]:
+    """The base primitive on the evaluation balls, and what exploration does on the first training round."""
+    model = RobotModel.from_urdf()
+    lab = Lab(seed, plan.confusion, model)
+    evaluation = lab.evaluate(primitive, plan.eval_balls)
+    explored, mean = [], []
+    for index in range(plan.round_size):
+        explored.append(float(lab.play(primitive, index, explore=True).true_score))
+        mean.append(float(lab.play(primitive, index, explore=False).true_score))
+    return {
+        "seed": seed,
+        "evaluation": evaluation,
+        "exploration": {
+            "explored_reward": float(np.mean(explored)),
+            "mean_reward": float(np.mean(mean)),
+            "changed": int(sum(a != b for a, b in zip(explored, mean, strict=True))),
+            "balls": plan.round_size,
+        },
+    }
+
+
+def run_variant(seed: int, plan: Plan, name: str, primitive: StrokePrimitive) -> dict[str, Any]:
+    variant = VARIANTS[name]
+    model = RobotModel.from_urdf()
+    lab = Lab(seed, plan.confusion, model)
+    limits = {"lower": model.lower[1:], "upper": model.upper[1:], "velocity_limits": model.velocity_limits[1:]}
+    checkpoints = [c for c in plan.checkpoints if c > 0]
+    if name not in plan.full_curve:
+        checkpoints = checkpoints[-1:]
+    current, pending = primitive, []
+    reached: list[Demonstration] = []
+    """Every scored stroke so far, of every version: the hit configurations the aiming gate checks (as the
+    server's job checks the robot's recent strokes), most of which the candidate was not fitted to."""
+    played = scored = published = refused = violations = aborts = 0
+    rounds, evaluations = [], {}
+    target = max(checkpoints)
+    limit = int(MAX_BALLS_FACTOR * target)
+    while scored < target and played < limit:
+        indices = range(played, played + plan.round_size)
+        strokes = train_round(lab, current, indices, source=variant.source)
+        played += len(strokes)
+        aborts += sum(s.aborted for s in strokes)
+        violations += sum(s.violated for s in strokes)
+        usable = [s for s in strokes if s.demo is not None]
+        scored += len(usable)
+        pending += usable
+        reached += [s.measured for s in usable if s.measured is not None]
+        entry: dict[str, Any] = {
+            "played": played,
+            "scored": scored,
+            "dataset": len(pending),
+            "aborted": sum(s.aborted for s in strokes),
+            "unsegmented": len(strokes) - len(usable),
+        }
+        if len(pending) >= 2:
+            rewards = np.array([s.score for s in pending])
+            result = refine_primitive(
+                current,
+                [s.demo for s in pending if s.demo is not None],
+                rewards,
+                beta=variant.beta,
+                n_eff=variant.n_eff,  # type: ignore[arg-type]
+                prior=prior_for(variant, current),
+                max_iter=JOB_MAX_ITER,
+                tol=JOB_TOL,
+                acceleration_limits=model.acceleration_limits[1:] if variant.gate == "aim" else None,
+                targets=hit_configurations(reached[-MAX_CONDITIONING_TARGETS:]) if variant.gate == "aim" else None,
+                **limits,
+            )
+            alpha = importance_weights(rewards, beta=variant.beta)
+            entry.update(
+                mean_reward=float(rewards.mean()),
+                kish=kish_effective_sample_size(alpha),
+                top_weight=float(alpha.max()),
+                weight_on_best=float(alpha[rewards == rewards.max()].sum()),
+                spread_before=spread(current),
+                spread_after=spread(result.primitive),
+                mean_change=mean_change(current, result.primitive),
+                gate_ok=bool(result.safety.ok),
+                aim_refused=bool(result.safety.conditioning is not None and not result.safety.conditioning.ok),
+                em_iterations=int(result.fit.n_iterations),
+                checksum=result.primitive.checksum,
+            )
+            if result.safety.ok:
+                current, pending = result.primitive, []
+                published += 1
+            else:
+                refused += 1
+        rounds.append(entry)
+        print(
+            f"    {name} seed {seed}: played {played}, scored {scored}, aborted {entry['aborted']} of the last "
+            f"{len(strokes)}, published {published}",
+            flush=True,
+        )
+        for checkpoint in checkpoints:
+            if checkpoint not in evaluations and scored >= checkpoint:
+                evaluations[checkpoint] = lab.evaluate(current, plan.eval_balls)
+    for checkpoint in checkpoints:  # not reached within the ball limit: the version the loop ended with
+        if checkpoint not in evaluations:
+            evaluations[checkpoint] = lab.evaluate(current, plan.eval_balls) | {"reached": scored}
+    return {
+        "seed": seed,
+        "variant": name,
+        "evaluations": {str(k): v for k, v in evaluations.items()},
+        "rounds": rounds,
+        "played": played,
+        "scored": scored,
+        "published": published,
+        "gate_refusals": refused,
+        "aim_refusals": sum(bool(r.get("aim_refused")) for r in rounds),
+        "training_aborts": aborts,
+        "training_violations": violations,
+        "final_checksum": current.checksum,
+        "final_spread": spread(current),
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Statistics and output
+
+
+def _estimate(scores: Sequence[float], seed: int) -> dict[str, Any]:
+    result = performance(scores, rng=np.random.default_rng(seed))
+    return {name: asdict(getattr(result, name)) for name in ("hit_rate", "success_rate", "average_reward")} | {
+        "n": result.n
+    }
+
+
+def paired_difference(
+    after: Sequence[float], before: Sequence[float], seed: int, n_boot: int = 4000
+) -> dict[str, float]:
+    """Mean of (after − before) over the same balls, with a percentile-bootstrap 95 % interval."""
+    a, b = np.asarray(after), np.asarray(before)
+    d = a - b
+    rng = np.random.default_rng(seed)
+    resampled = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
+    low, high = np.quantile(resampled, [0.025, 0.975])
+    return {"value": float(d.mean()), "low": float(low), "high": float(high)}
+
+
+def _cell(estimate: dict[str, float], percent: bool) -> str:
+    if percent:
+        return f"{100 * estimate['value']:.0f}% [{100 * estimate['low']:.0f}, {100 * estimate['high']:.0f}]"
+    return f"{estimate['value']:.2f} [{estimate['low']:.2f}, {estimate['high']:.2f}]"
+
+
+def table(columns: list[tuple[str, dict[str, Any]]]) -> str:
+    width = 24
+    lines = ["| # trajectories".ljust(16) + "".join(f"| {label}".ljust(width) for label, _ in columns) + "|"]
+    lines.append("|" + "-" * 15 + ("|" + "-" * (width - 1)) * len(columns) + "|")
+    for key, name, percent in (
+        ("hit_rate", "Hit Rate", True),
+        ("success_rate", "Success Rate", True),
+        ("average_reward", "Avg. Reward", False),
+    ):
+        lines.append(
+            f"| {name}".ljust(16) + "".join(f"| {_cell(c[key], percent)}".ljust(width) for _, c in columns) + "|"
+        )
+    return "\n".join(lines)
+
+
+def svg_curve(curves: dict[str, list[tuple[int, dict[str, float]]]], path: Path, *, title: str) -> None:
+    """Average reward (with its 95 % interval) against scored trajectories, one line per variant."""
+    width, height, left, right, top, bottom = 720, 420, 70, 160, 40, 50
+    xs = sorted({x for points in curves.values() for x, _ in points})
+    x_max = max(xs) if xs else 1
+    y_max = 2.0
+
+    def px(x: float) -> float:
+        return left + (width - left - right) * x / x_max
+
+    def py(y: float) -> float:
+        return top + (height - top - bottom) * (1.0 - y / y_max)
+
+    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf"]
+    parts = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" font-family="sans-serif" '
+        'font-size="12">',
+        f'<rect width="{width}" height="{height}" fill="white"/>',
+        f'<text x="{left}" y="22" font-size="14">{title}</text>',
+        f'<line x1="{left}" y1="{py(0)}" x2="{px(x_max)}" y2="{py(0)}" stroke="black"/>',
+        f'<line x1="{left}" y1="{py(0)}" x2="{left}" y2="{py(y_max)}" stroke="black"/>',
+        f'<text x="{(left + px(x_max)) / 2}" y="{height - 12}" text-anchor="middle">scored trajectories</text>',
+        f'<text x="16" y="{(top + py(0)) / 2}" transform="rotate(-90 16 {(top + py(0)) / 2})" '
+        'text-anchor="middle">average reward (0–2)</text>',
+    ]
+    for y in (0.0, 0.5, 1.0, 1.5, 2.0):
+        parts.append(f'<line x1="{left - 4}" y1="{py(y)}" x2="{px(x_max)}" y2="{py(y)}" stroke="#ddd"/>')
+        parts.append(f'<text x="{left - 8}" y="{py(y) + 4}" text-anchor="end">{y:.1f}</text>')
+    for x in xs:
+        parts.append(f'<text x="{px(x)}" y="{py(0) + 18}" text-anchor="middle">{x}</text>')
+    for i, (name, points) in enumerate(curves.items()):
+        colour = colours[i % len(colours)]
+        offset = (i - (len(curves) - 1) / 2) * 4.0
+        line = " ".join(f"{px(x) + offset:.1f},{py(e['value']):.1f}" for x, e in points)
+        parts.append(f'<polyline points="{line}" fill="none" stroke="{colour}" stroke-width="2"/>')
+        for x, e in points:
+            cx = px(x) + offset
+            parts.append(f'<line x1="{cx}" y1="{py(e["low"])}" x2="{cx}" y2="{py(e["high"])}" stroke="{colour}"/>')
+            parts.append(f'<circle cx="{cx}" cy="{py(e["value"])}" r="3.5" fill="{colour}"/>')
+        parts.append(f'<rect x="{width - right + 15}" y="{top + 18 * i}" width="12" height="12" fill="{colour}"/>')
+        parts.append(f'<text x="{width - right + 32}" y="{top + 18 * i + 10}">{name}</text>')
+    parts.append("</svg>")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(parts) + "\n", encoding="utf-8")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def parse(argv: Sequence[str] | None) -> tuple[Plan, int]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="a smoke run: 3 seeds, short rounds, few balls")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds (default 3; at least 3 for the table)")
+    parser.add_argument("--round-size", type=int, default=10, help="strokes per round (default 10)")
+    parser.add_argument("--eval-balls", type=int, default=100, help="evaluation balls per checkpoint (100)")
+    parser.add_argument("--confusion", type=float, default=0.1, help="the simulated evaluator's confusion (0.1)")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
+    parser.add_argument("--demos", type=int, default=50, help="demonstrations of the base primitive (50)")
+    parser.add_argument("--demo-seed", type=int, default=0, help="seed of the demonstrations (0)")
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2, the machine's cores)")
+    parser.add_argument("--checkpoints", default="0,20,50,100", help="scored trajectories to evaluate at")
+    parser.add_argument(
+        "--full-curve", default=MAIN, help=f"variants evaluated at every checkpoint, the others at the last ({MAIN})"
+    )
+    args = parser.parse_args(argv)
+    variants = tuple(name for name in args.variants.split(",") if name)
+    unknown = [name for name in variants if name not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    if args.quick:
+        plan = Plan((0, 1, 2), 5, (0, 10), 10, args.confusion, (MAIN, "ours-hold"), (MAIN,), 20, args.demo_seed)
+    else:
+        plan = Plan(
+            tuple(range(args.seeds)),
+            args.round_size,
+            tuple(int(c) for c in args.checkpoints.split(",")),
+            args.eval_balls,
+            args.confusion,
+            variants,
+            tuple(name for name in args.full_curve.split(",") if name),
+            args.demos,
+            args.demo_seed,
+        )
+    return plan, max(1, args.jobs)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    logging.getLogger("robot_agent").setLevel(logging.ERROR)
+    plan, jobs = parse(argv)
+    started = time.perf_counter()
+    model = RobotModel.from_urdf()
+    print(f"base primitive: {plan.demos} demonstrations (seed {plan.demo_seed}) …", flush=True)
+    base, base_info = base_primitive(plan, model)
+    print(f"  {json.dumps(base_info)}", flush=True)
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        base_runs = [pool.submit(run_base, seed, plan, base) for seed in plan.seeds]
+        variant_runs = [
+            pool.submit(run_variant, seed, plan, name, base) for name in plan.variants for seed in plan.seeds
+        ]
+        bases = [future.result() for future in base_runs]
+        print(f"base evaluated on {len(bases)} seeds ({time.perf_counter() - started:.0f} s)", flush=True)
+        runs = []
+        for future in variant_runs:
+            runs.append(future.result())
+            print(
+                f"  {runs[-1]['variant']} seed {runs[-1]['seed']} done ({time.perf_counter() - started:.0f} s)",
+                flush=True,
+            )
+    elapsed = time.perf_counter() - started
+    report = summarise(plan, base, base_info, bases, runs, elapsed)
+    print(report["text"])
+    curves = report["curves"]
+    svg_curve(
+        curves, OUT.parent / "refinement_curve.svg", title="Average reward of the current version, 95 % intervals"
+    )
+    print(f"learning curve: {OUT.parent / 'refinement_curve.svg'}")
+    del report["text"], report["curves"]
+    print(json.dumps(report, separators=(",", ":")))
+    return 0
+
+
+def summarise(
+    plan: Plan,
+    base: StrokePrimitive,
+    base_info: dict[str, Any],
+    bases: list[dict[str, Any]],
+    runs: list[dict[str, Any]],
+    elapsed: float,
+) -> dict[str, Any]:
+    base_scores = [s for b in bases for s in b["evaluation"]["scores"]]
+    by_variant: dict[str, list[dict[str, Any]]] = {}
+    for run in runs:
+        by_variant.setdefault(run["variant"], []).append(run)
+    lines = [
+        "",
+        f"seeds {list(plan.seeds)}, rounds of {plan.round_size} exploring strokes, evaluator confusion "
+        f"{plan.confusion}, {plan.eval_balls} evaluation balls per seed and checkpoint (pooled: "
+        f"{plan.eval_balls * len(plan.seeds)}), {elapsed / 60:.1f} min on {os.cpu_count()} cores",
+    ]
+    result: dict[str, Any] = {
+        "benchmark": "refinement_curve",
+        "plan": asdict(plan),
+        "base": base_info,
+        "elapsed_s": round(elapsed, 1),
+    }
+    curves: dict[str, list[tuple[int, dict[str, float]]]] = {}
+    tables: dict[str, Any] = {}
+    comparisons: dict[str, Any] = {}
+    base_estimate = _estimate(base_scores, 0)
+    for name, variant_runs in by_variant.items():
+        variant = VARIANTS[name]
+        columns = [("0 (base primitive)", base_estimate)]
+        checkpoints = sorted({int(k) for run in variant_runs for k in run["evaluations"]})
+        curve = [(0, base_estimate["average_reward"])]
+        for checkpoint in checkpoints:
+            scores = [s for run in variant_runs for s in run["evaluations"][str(checkpoint)]["scores"]]
+            estimate = _estimate(scores, checkpoint)
+            columns.append((str(checkpoint), estimate))
+            curve.append((checkpoint, estimate["average_reward"]))
+        curves[f"{name} ({variant.origin})"] = curve
+        last = str(checkpoints[-1])
+        before = [s for b in sorted(bases, key=lambda b: b["seed"]) for s in b["evaluation"]["scores"]]
+        after_sorted = [
+            s for run in sorted(variant_runs, key=lambda r: r["seed"]) for s in run["evaluations"][last]["scores"]
+        ]
+        success = paired_difference([float(s >= 1.0) for s in after_sorted], [float(s >= 1.0) for s in before], 1)
+        reward = paired_difference(after_sorted, before, 2)
+        rounds = [r for run in variant_runs for r in run["rounds"] if "kish" in r]
+        comparisons[name] = {
+            "variant": asdict(variant),
+            "at": int(last),
+            "reward_change": reward,
+            "success_change": success,
+            "published": sum(run["published"] for run in variant_runs),
+            "gate_refusals": sum(run["gate_refusals"] for run in variant_runs),
+            "aim_refusals": sum(run.get("aim_refusals", 0) for run in variant_runs),
+            "training_aborts": sum(run["training_aborts"] for run in variant_runs),
+            "executed_limit_violations": sum(run["training_violations"] for run in variant_runs)
+            + sum(run["evaluations"][k]["violations"] for run in variant_runs for k in run["evaluations"]),
+            "evaluation_aborts": sum(
+                run["evaluations"][k]["aborts"] for run in variant_runs for k in run["evaluations"]
+            ),
+            "mean_kish_fraction": float(np.mean([r["kish"] / r["dataset"] for r in rounds])) if rounds else None,
+            "mean_weight_on_best": float(np.mean([r["weight_on_best"] for r in rounds])) if rounds else None,
+            "spread_base": spread(base),
+            "spread_final": float(np.mean([run["final_spread"] for run in variant_runs])),
+            "mean_change_per_round": float(np.mean([r["mean_change"] for r in rounds])) if rounds else None,
+            "distinct_final_versions": len({run["final_checksum"] for run in variant_runs}),
+        }
+        tables[name] = {label: estimate for label, estimate in columns}
+        lines += [
+            "",
+            f"{name} — β={variant.beta:g}, N_eff={variant.n_eff}, prior={variant.prior}, gate={variant.gate} "
+            f"({variant.origin})",
+        ]
+        lines.append(table(columns))
+    result["tables"] = tables
+    result["comparisons"] = comparisons
+    lines += ["", "change at the last checkpoint against the base primitive on the same balls (paired, 95 %):"]
+    for name, c in comparisons.items():
+        lines.append(
+            f"  {name:<14} Δ reward {c['reward_change']['value']:+.3f} [{c['reward_change']['low']:+.3f}, "
+            f"{c['reward_change']['high']:+.3f}]  Δ success {100 * c['success_change']['value']:+.1f} pts "
+            f"[{100 * c['success_change']['low']:+.1f}, {100 * c['success_change']['high']:+.1f}]  published "
+            f"{c['published']}, gate refusals {c['gate_refusals']} (aim {c['aim_refusals']}), executed limit "
+            f"violations "
+            f"{c['executed_limit_violations']}"
+        )
+    lines += ["", "what the method does (means over rounds):"]
+    for name, c in comparisons.items():
+        lines.append(
+            f"  {name:<14} Kish N_eff/N {c['mean_kish_fraction']:.2f}, weight on the best-scored strokes "
+            f"{c['mean_weight_on_best']:.2f}, mean stroke moves {c['mean_change_per_round']:.4f} rad per round, "
+            f"spread {c['spread_base']:.4f} → {c['spread_final']:.4f} rad, training aborts {c['training_aborts']}"
+        )
+    exploration = [b["exploration"] for b in bases]
+    changed = sum(e["changed"] for e in exploration)
+    total = sum(e["balls"] for e in exploration)
+    result["exploration"] = {
+        "changed_outcome": changed,
+        "balls": total,
+        "explored_reward": float(np.mean([e["explored_reward"] for e in exploration])),
+        "mean_reward": float(np.mean([e["mean_reward"] for e in exploration])),
+    }
+    lines.append(
+        f"  exploration on the first round's balls: {changed} of {total} outcomes differ from the mean stroke's; "
+        f"reward {result['exploration']['explored_reward']:.2f} exploring vs {result['exploration']['mean_reward']:.2f}"
+    )
+    paper = ", ".join(f"{key} {value}" for key, value in PAPER.items())
+    lines.append(f"  the paper (10 balls each at 0, 20, 50 trajectories): {paper}")
+    counts = {f"{s:g}": sum(1 for x in base_scores if x == s) for s in SCORES}
+    lines.append(f"  base primitive's scores on the evaluation balls: {counts}")
+    result["base_counts"] = counts
+    result["text"] = "\n".join(lines)
+    result["curves"] = curves
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main())
