@@ -54,6 +54,7 @@ from courtside.promp import WeightPrior
 from courtside.refinement import (
     MAX_CONDITIONING_TARGETS,
     Demonstration,
+    demonstration_from_exploration,
     fit_primitive,
     hit_configurations,
     hold_prior,
@@ -275,11 +276,7 @@ def from_weights(recording: Recording, primitive: StrokePrimitive, n_steps: int 
     strike = recording.first_event(EVENT_STRIKE)
     if strike is None or "weight_deviation" not in strike.data:
         return None
-    promp = primitive.promp
-    weights = promp.weight_mean + np.asarray(strike.data["weight_deviation"], dtype=float)
-    phases = np.linspace(0.0, 1.0, n_steps)
-    positions, _ = promp.trajectory_from_weights(weights, phases, duration=primitive.duration)
-    return Demonstration(phases * primitive.duration, positions, primitive.hit_phase)
+    return demonstration_from_exploration(primitive, strike.data["weight_deviation"], n_steps=n_steps)
 
 
 def train_round(lab: Lab, primitive: StrokePrimitive, indices: Sequence[int], *, source: str) -> list[Stroke]:

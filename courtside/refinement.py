@@ -185,6 +185,28 @@ def named_prior(name: PriorName, current: StrokePrimitive) -> PriorSpec:
     raise ValueError(f"prior must be 'none', 'empirical' or 'hold', got {name!r}")
 
 
+def demonstration_from_exploration(
+    primitive: StrokePrimitive, weight_deviation: ArrayLike, *, n_steps: int = 100
+) -> Demonstration:
+    """The stroke a robot chose while exploring, rebuilt in weight space: Φ(μ_w + δ) on ``n_steps`` phases at the
+    primitive's duration and hit phase, δ the sampled weights minus the conditioned mean's (the ``strike``
+    event's ``weight_deviation``).
+
+    Refitting to it moves the mean stroke by what exploration tried and was scored for, and by nothing else: the
+    measured stroke also carries the ball's conditioning, the blend from the ready pose, the arm's tracking lag
+    and the segmentation's timing, each of which a refit takes for intent and accumulates round after round.
+    """
+    if not isinstance(primitive, StrokePrimitive):
+        raise ValueError(f"primitive must be a StrokePrimitive, got {type(primitive).__name__}")
+    promp = primitive.promp
+    deviation = validation.float_array(weight_deviation, "weight_deviation", ndim=1)
+    if deviation.shape != (promp.n_weights,):
+        raise ValueError(f"weight_deviation must have {promp.n_weights} values, got {deviation.size}")
+    phases = np.linspace(0.0, 1.0, validation.count(n_steps, "n_steps", minimum=2))
+    positions, _ = promp.trajectory_from_weights(promp.weight_mean + deviation, phases, duration=primitive.duration)
+    return Demonstration(phases * primitive.duration, positions, primitive.hit_phase)
+
+
 DEFAULT_MIN_FEASIBLE = 0.9
 """Fraction of the strokes' hit configurations a refined candidate must still reach inside the limits."""
 MAX_CONDITIONING_TARGETS = 200

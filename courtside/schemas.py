@@ -413,6 +413,13 @@ class RefineRequest(_Request):
         default=1e-4, gt=0, allow_inf_nan=False, description="Convergence threshold on the log-likelihood change."
     )
     n_sigma: float = Field(default=2.0, gt=0, le=10, description="The safety gate checks mean ± n_sigma σ.")
+    source: Literal["auto", "exploration", "measured"] = Field(
+        default="auto",
+        description=(
+            "What the EM refits: 'exploration' (each stroke rebuilt from the weights its strike event recorded), "
+            "'measured' (the segmented joint states, the paper's) or 'auto' (exploration when every stroke has it)."
+        ),
+    )
     prior: Literal["none", "empirical", "hold"] = Field(
         default="hold",
         description=(

@@ -4,7 +4,10 @@ Requesting one (:func:`request_refinement`) checks the base version and the stro
 job in the caller's transaction. The job (:data:`REFINE`) takes the strokes executed with the base version that
 have scores (or the operator's chosen subset), rewards r_n = the mean of each stroke's current scores, importance
 weights α = softmax(β r), and runs the weighted EM from the base parameters
-(:func:`courtside.refinement.refine_primitive`), then the safety gate with the robot's limits. It stores a
+(:func:`courtside.refinement.refine_primitive`) on each stroke's recorded exploration (its strike event's weight
+deviation, rebuilt by :func:`courtside.refinement.demonstration_from_exploration`) or on its measured, segmented
+joint states (``source``), then the safety gate with the robot's limits, whose aiming check tries the hit
+configurations of the robot's most recent strokes. It stores a
 candidate version whose dataset (stroke ids, rewards, weights), fit (log-likelihood curve, iterations, N_eff) and
 safety report are kept with it, and publishes it when ``auto_publish`` is on and the gate passed. A job that
 fails stores nothing and says why in its error. The version's ``job_id`` is unique, so a job that is rerun
@@ -21,8 +24,17 @@ import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
+from courtside.bags import EVENT_STRIKE
 from courtside.primitive import StrokePrimitive
-from courtside.refinement import Demonstration, RefinementResult, named_prior, refine_primitive
+from courtside.refinement import (
+    MAX_CONDITIONING_TARGETS,
+    Demonstration,
+    RefinementResult,
+    demonstration_from_exploration,
+    hit_configurations,
+    named_prior,
+    refine_primitive,
+)
 from courtside.schemas import RefineRequest
 from server import audit, versions
 from server.audit import WORKER, Actor
@@ -94,12 +106,41 @@ class RefineOutcome:
     rewards: list[float]
     result: RefinementResult
     request: RefineRequest
+    source: str
 
 
 def _demonstration(arrays: dict[str, Any], hit_phase: float) -> Demonstration:
     return Demonstration(
         times=arrays["segment_times"], positions=arrays["segment_positions"], hit_phase=float(hit_phase)
     )
+
+
+def _weight_deviation(events: list[Any], n_weights: int) -> np.ndarray | None:
+    """The exploration a stroke's ``strike`` event recorded, when it holds ``n_weights`` finite numbers."""
+    for event in events:
+        if isinstance(event, dict) and event.get("kind") == EVENT_STRIKE:
+            data = event.get("data") or {}
+            values = data.get("weight_deviation")
+            if not isinstance(values, list) or len(values) != n_weights:
+                return None
+            try:
+                deviation = np.array(values, dtype=float)
+            except (TypeError, ValueError):
+                return None
+            return deviation if np.all(np.isfinite(deviation)) else None
+    return None
+
+
+def _gate_targets(session: Session, robot_id: int) -> np.ndarray:
+    """Hit configurations of the robot's most recent strokes, of every version: what the aiming check tries."""
+    rows = session.execute(
+        sa.select(Stroke.hit_phase, StrokeData.arrays)
+        .join(StrokeData, StrokeData.stroke_id == Stroke.id)
+        .where(Stroke.robot_id == robot_id)
+        .order_by(Stroke.id.desc())
+        .limit(MAX_CONDITIONING_TARGETS)
+    ).all()
+    return hit_configurations([_demonstration(decode_arrays(row.arrays), row.hit_phase) for row in rows])
 
 
 def run_refinement(context: JobContext) -> RefineOutcome:
@@ -116,21 +157,34 @@ def run_refinement(context: JobContext) -> RefineOutcome:
             raise JobFailedError(f"only {len(scored)} scored stroke(s) of the base version remain; need {MIN_STROKES}")
         ids = [stroke_id for stroke_id, _ in scored]
         rows = session.execute(
-            sa.select(Stroke.id, Stroke.hit_phase, StrokeData.arrays)
+            sa.select(Stroke.id, Stroke.hit_phase, StrokeData.arrays, StrokeData.events)
             .join(StrokeData, StrokeData.stroke_id == Stroke.id)
             .where(Stroke.id.in_(ids))
             .order_by(Stroke.id)
         ).all()
         document, robot_id, base_id = base.document, base.robot_id, base.id
-    demos = [_demonstration(decode_arrays(row.arrays), row.hit_phase) for row in rows]
+        targets = _gate_targets(session, robot_id)
+    base_primitive = StrokePrimitive.from_json(document)
+    deviations = [_weight_deviation(row.events, base_primitive.promp.n_weights) for row in rows]
+    missing = [int(row.id) for row, deviation in zip(rows, deviations, strict=True) if deviation is None]
+    source = request.source if request.source != "auto" else ("measured" if missing else "exploration")
+    if source == "exploration":
+        if missing:
+            raise JobFailedError(
+                f"strokes {missing[:20]} recorded no exploration (a strike event's weight_deviation for the base "
+                "version's weights); refine them with source 'measured'"
+            )
+        demos = [demonstration_from_exploration(base_primitive, d) for d in deviations if d is not None]
+    else:
+        demos = [_demonstration(decode_arrays(row.arrays), row.hit_phase) for row in rows]
     rewards = np.array([reward for _, reward in scored])
     context.log(
         "refine.data",
-        f"{len(demos)} strokes of version {base_id}, mean reward {float(rewards.mean()):.3f}",
+        f"{len(demos)} strokes of version {base_id} ({source}), mean reward {float(rewards.mean()):.3f}",
         n_strokes=len(demos),
         mean_reward=float(rewards.mean()),
+        source=source,
     )
-    base_primitive = StrokePrimitive.from_json(document)
     model = robot_model(urdf)
     lower, upper, velocity = versions.limits_for(model, tuple(base_primitive.joint_names))
     columns = [model.joint_names.index(name) for name in base_primitive.joint_names]
@@ -148,6 +202,7 @@ def run_refinement(context: JobContext) -> RefineOutcome:
         velocity_limits=velocity,
         n_sigma=request.n_sigma,
         acceleration_limits=model.acceleration_limits[columns],  # and the candidate can still be aimed
+        targets=targets,
     )
     context.log(
         "refine.fitted",
@@ -157,7 +212,7 @@ def run_refinement(context: JobContext) -> RefineOutcome:
         n_eff=float(result.n_eff),
         safety_ok=bool(result.safety.ok),
     )
-    return RefineOutcome(robot_id, base_id, ids, rewards.tolist(), result, request)
+    return RefineOutcome(robot_id, base_id, ids, rewards.tolist(), result, request, source)
 
 
 def store_refinement(session: Session, context: JobContext, outcome: RefineOutcome) -> dict[str, Any]:
@@ -180,6 +235,8 @@ def store_refinement(session: Session, context: JobContext, outcome: RefineOutco
             ],
             fit={
                 "beta": outcome.request.beta,
+                "prior": outcome.request.prior,
+                "source": outcome.source,
                 "n_eff_mode": outcome.request.n_eff,
                 "n_eff": float(result.n_eff),
                 "log_likelihoods": [float(x) for x in result.fit.log_likelihoods],
@@ -194,6 +251,7 @@ def store_refinement(session: Session, context: JobContext, outcome: RefineOutco
         "version": version.version,
         "status": version.status,
         "n_strokes": len(version.dataset or []),
+        "source": (version.fit or {}).get("source"),
         "safety_ok": bool(version.safety.get("ok")),
         "n_eff": (version.fit or {}).get("n_eff"),
         "n_iterations": (version.fit or {}).get("n_iterations"),

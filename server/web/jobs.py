@@ -29,6 +29,7 @@ JOB_PAGE_SIZE = 50
 DEFAULTS = {
     "beta": "1",
     "prior": "hold",
+    "source": "auto",
     "n_eff": "n",
     "n_eff_value": "",
     "max_iter": "20",
@@ -82,6 +83,7 @@ def refine(
     beta: Annotated[str, Form(max_length=32)] = "1",
     n_eff: Annotated[str, Form(pattern="^(n|kish|value)$")] = "n",
     prior: Annotated[str, Form(pattern="^(none|empirical|hold)$")] = "hold",
+    source: Annotated[str, Form(pattern="^(auto|exploration|measured)$")] = "auto",
     n_eff_value: Annotated[str, Form(max_length=32)] = "",
     max_iter: Annotated[str, Form(max_length=8)] = "20",
     n_sigma: Annotated[str, Form(max_length=32)] = "2",
@@ -90,6 +92,7 @@ def refine(
         "beta": beta,
         "n_eff": n_eff,
         "prior": prior,
+        "source": source,
         "n_eff_value": n_eff_value,
         "max_iter": max_iter,
         "n_sigma": n_sigma,
@@ -111,6 +114,7 @@ def refine(
                 beta=beta,
                 n_eff=n_eff_value if n_eff == "value" else n_eff,
                 prior=prior,
+                source=source,
                 max_iter=max_iter,
                 n_sigma=n_sigma,
             )

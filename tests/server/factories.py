@@ -75,8 +75,10 @@ def synthetic_stroke(
     t0: float = T0,
     stroke_duration: float | None = None,
     hit_fraction: float | None = None,
+    weight_deviation: tuple[float, ...] | None = None,
 ) -> SyntheticStroke:
-    """One recording of a stroke (joint states, commands, ball, events, ground truth)."""
+    """One recording of a stroke (joint states, commands, ball, events, ground truth); with ``weight_deviation``
+    its ``strike`` event records that exploration (the sampled weights minus the conditioned mean's)."""
     duration = stroke_duration if stroke_duration is not None else float(rng.uniform(0.5, 0.7))
     fraction = hit_fraction if hit_fraction is not None else float(rng.uniform(0.45, 0.6))
     rest = 0.4
@@ -116,6 +118,9 @@ def synthetic_stroke(
         ),
         StrokeEvent(t0 + rest, "state", {"state": "STRIKING"}),
     )
+    if weight_deviation is not None:
+        strike = {"start_time": t0 + rest, "duration": duration, "sampled": True}
+        events += (StrokeEvent(t0 + rest, "strike", {**strike, "weight_deviation": list(weight_deviation)}),)
     truth: dict[str, Any] = {"score": score if score is not None else 0.5, "miss_distance": 0.0}
     recording = Recording(states, commands, measurements, estimates, events, truth)
     return SyntheticStroke(recording, fraction, plane)

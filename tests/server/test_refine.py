@@ -53,6 +53,48 @@ def test_the_prior_decides_whether_the_exploration_covariance_moves(api: Stack) 
     assert np.abs(candidates["hold"].weight_mean - base.promp.weight_mean).max() > 1e-3
 
 
+def test_strokes_that_recorded_their_exploration_are_refitted_from_it(api: Stack) -> None:
+    """With every stroke's exploration recorded, the job refits Φ(μ + δ) (source auto → exploration): under the
+    hold prior the candidate's mean weights move to the α-weighted mean of the deviations; a stroke without one
+    makes auto fall back to the measured strokes, and an explicit exploration request fail with the stroke named."""
+    version_id, checksum = api.publish_base()
+    base = StrokePrimitive.from_document(api.operator.get(f"/api/v1/primitives/{version_id}").json()["parameters"])
+    rng = np.random.default_rng(21)
+    deviations = rng.multivariate_normal(np.zeros(base.promp.n_weights), base.promp.weight_cov, size=4)
+    ids = [
+        api.upload(api.bag(version_id=version_id, checksum=checksum, weight_deviation=tuple(d)))["stroke_id"]
+        for d in deviations
+    ]
+    rewards = [0.0, 0.5, 1.0, 2.0]
+    for stroke_id, score in zip(ids, rewards, strict=True):
+        assert api.evaluator().put(f"/api/v1/strokes/{stroke_id}/score", json={"score": score}).status_code == 200
+    job = api.operator.post("/api/v1/jobs/refine", json={"base_version_id": version_id, "beta": 2.0}).json()
+    _work(api)
+    done = api.operator.get(f"/api/v1/jobs/{job['id']}").json()
+    assert done["status"] == "succeeded", done["error"]
+    assert done["result"]["source"] == "exploration"
+    assert next(e for e in done["log"] if e["event"] == "refine.data")["data"]["source"] == "exploration"
+    version = api.operator.get(f"/api/v1/primitives/{done['result']['version_id']}").json()
+    assert (version["fit"]["source"], version["fit"]["prior"]) == ("exploration", "hold")
+    alpha = np.array([d["weight"] for d in version["dataset"]])
+    moved = StrokePrimitive.from_document(version["parameters"]).promp.weight_mean - base.promp.weight_mean
+    expected = alpha @ deviations
+    assert np.linalg.norm(moved - expected) < 0.1 * np.linalg.norm(expected)
+
+    # One more scored stroke without a recorded exploration.
+    plain = api.upload(api.bag(version_id=version_id, checksum=checksum))["stroke_id"]
+    assert api.evaluator().put(f"/api/v1/strokes/{plain}/score", json={"score": 1.0}).status_code == 200
+    auto = api.operator.post("/api/v1/jobs/refine", json={"base_version_id": version_id}).json()
+    _work(api)
+    assert api.operator.get(f"/api/v1/jobs/{auto['id']}").json()["result"]["source"] == "measured"
+    strict = api.operator.post(
+        "/api/v1/jobs/refine", json={"base_version_id": version_id, "source": "exploration"}
+    ).json()
+    _work(api)
+    failed = api.operator.get(f"/api/v1/jobs/{strict['id']}").json()
+    assert failed["status"] == "failed" and f"strokes [{plain}] recorded no exploration" in failed["error"]
+
+
 def test_a_refinement_makes_a_candidate_with_its_dataset_fit_and_safety(api: Stack) -> None:
     base_id, ids = _scored_strokes(api)
     api.evaluator(1).put(f"/api/v1/strokes/{ids[0]}/score", json={"score": 1})  # stroke 0: mean of 0 and 1
