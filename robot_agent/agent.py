@@ -25,21 +25,25 @@ from __future__ import annotations
 import fcntl
 import json
 import logging
+import math
 import os
 import secrets
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
+from courtside.bags import EVENT_STRIKE
 from courtside.frames import ARM_JOINT_NAMES
 from courtside.kinematics import RobotModel
 from courtside.primitive import StrokePrimitive
-from courtside.safety import check_primitive
+from courtside.refinement import DEFAULT_MIN_FEASIBLE
+from courtside.safety import check_conditioning, check_primitive, feasible_targets
 from robot_agent.client import (
     API,
     DEFAULT_MAX_BYTES,
@@ -207,6 +211,9 @@ class AgentState:
     robot: str | None = None
     next_ball: int = 0
     version: dict[str, Any] | None = None
+    targets: list[list[float]] = field(default_factory=list)
+    """The hit configurations the robot aimed its most recent strokes at (``strike`` events' ``hit_positions``, at
+    most :data:`MAX_AIM_TARGETS`): what the local gate checks a new version can still be aimed at."""
 
     @classmethod
     def load(cls, path: Path) -> AgentState:
@@ -219,6 +226,7 @@ class AgentState:
                 robot=data.get("robot"),
                 next_ball=int(data.get("next_ball", 0)),
                 version=data.get("version"),
+                targets=[[float(x) for x in row] for row in data.get("targets", [])],
             )
         except (ValueError, TypeError, AttributeError, KeyError) as exc:
             raise ValueError(f"{path} is not the agent's state file: {exc!r}") from exc
@@ -231,6 +239,7 @@ class AgentState:
                 "robot": self.robot,
                 "next_ball": self.next_ball,
                 "version": self.version,
+                "targets": self.targets,
             }
             json.dump(document, stream)
             stream.flush()
@@ -350,9 +359,23 @@ def claim_slot(pool: Path, *, limit: int = 1000) -> tuple[Path, int, DirectoryLo
 # Adoption
 
 
-def local_gate_problem(primitive: StrokePrimitive, model: RobotModel, *, n_sigma: float) -> str | None:
-    """Why the robot must not play ``primitive`` (None when it may): joint names that are not the robot's arm, or
-    the safety gate with the robot's own limits (mean ± ``n_sigma`` σ inside positions and velocities)."""
+MAX_AIM_TARGETS = 200
+"""Recent hit configurations the robot keeps for its local aiming check."""
+
+
+def local_gate_problem(
+    primitive: StrokePrimitive,
+    model: RobotModel,
+    *,
+    n_sigma: float,
+    targets: Sequence[Sequence[float]] = (),
+    reference: StrokePrimitive | None = None,
+) -> str | None:
+    """Why the robot must not play ``primitive`` (None when it may): joint names that are not the robot's arm, the
+    safety gate with the robot's own limits (mean ± ``n_sigma`` σ inside positions and velocities), or, given the
+    hit configurations of its recent strokes, that it cannot be aimed at them
+    (``courtside.safety.check_conditioning`` with the robot's acceleration limits): it must reach 90 % of them, or
+    as many as ``reference`` (the version it plays now) reaches."""
     arm = tuple(model.joint_names[1:])
     if tuple(primitive.joint_names) != arm or arm != ARM_JOINT_NAMES:
         return f"its joints {list(primitive.joint_names)} are not this robot's arm joints {list(arm)}"
@@ -363,12 +386,32 @@ def local_gate_problem(primitive: StrokePrimitive, model: RobotModel, *, n_sigma
         velocity_limits=model.velocity_limits[1:],
         n_sigma=n_sigma,
     )
-    if report.ok:
+    if not report.ok:
+        worst = "; ".join(
+            f"{v.joint} {v.quantity} {v.value:.3g} beyond {v.limit:.3g} at phase {v.phase:.2f}"
+            for v in report.violations
+        )
+        return f"the local safety gate (mean ± {n_sigma:g}σ inside this robot's limits) fails: {worst}"
+    if len(targets) == 0:
         return None
-    worst = "; ".join(
-        f"{v.joint} {v.quantity} {v.value:.3g} beyond {v.limit:.3g} at phase {v.phase:.2f}" for v in report.violations
+    points = np.asarray(targets, dtype=float)
+    limits = {
+        "lower": model.lower[1:],
+        "upper": model.upper[1:],
+        "velocity_limits": model.velocity_limits[1:],
+        "acceleration_limits": model.acceleration_limits[1:],
+    }
+    required = math.ceil(DEFAULT_MIN_FEASIBLE * len(points) - 1e-9)
+    if reference is not None:
+        reached, _, _ = feasible_targets(reference, points, **limits)
+        required = min(required, int(np.count_nonzero(reached)))
+    aimed = check_conditioning(primitive, points, required=required, **limits)
+    if aimed.ok:
+        return None
+    return (
+        f"it cannot be aimed: conditioned on this robot's {aimed.n_targets} most recent hit configurations it reaches "
+        f"{aimed.n_feasible} inside the limits, {required} needed (largest miss {aimed.max_reach_error:.3g} rad)"
     )
-    return f"the local safety gate (mean ± {n_sigma:g}σ inside this robot's limits) fails: {worst}"
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -546,7 +589,13 @@ class RobotAgent:
         version = result.version
         if version is None:
             return
-        problem = local_gate_problem(version.primitive, self.model, n_sigma=self.config.n_sigma)
+        problem = local_gate_problem(
+            version.primitive,
+            self.model,
+            n_sigma=self.config.n_sigma,
+            targets=self.state.targets,
+            reference=None if self.current is None else self.current.primitive,
+        )
         if problem is not None:
             self._refuse(version.checksum, version, problem)
             return
@@ -689,6 +738,14 @@ class RobotAgent:
             played.recorder.event(start, kind, data)
         self._pending_events.clear()
         entry = self.spool.put(played.recording(), name=played.ball_id)
+        aimed = [
+            [float(x) for x in event.data["hit_positions"]]
+            for event in played.recorder.events
+            if event.kind == EVENT_STRIKE and "hit_positions" in event.data
+        ]
+        if aimed:
+            self.state.targets = (self.state.targets + aimed)[-MAX_AIM_TARGETS:]
+            self._save_state()
         sha256 = sha256_of(entry.path)
         truth = None
         if played.truth is not None:

@@ -17,6 +17,8 @@ import sqlalchemy as sa
 
 from courtside.bags import TOPIC_EVENTS, read_bag
 from courtside.kinematics import DEFAULT_URDF, RobotModel
+from courtside.primitive import StrokePrimitive
+from courtside.promp import ProMP
 from robot_agent.agent import (
     EVENT_PRIMITIVE_ADOPTED,
     EVENT_PRIMITIVE_REFUSED,
@@ -446,3 +448,35 @@ def test_the_documented_hardware_court_plays_spools_and_uploads_without_a_ledger
             .where(RecordingRow.robot_id == robot_id)
         )
     assert truths == 0
+
+
+def test_the_local_gate_refuses_a_version_that_cannot_be_aimed_at_the_robots_recent_hits() -> None:
+    """A version whose Σ_w has no variance where the robot's recent hit configurations lie cannot bend its stroke to
+    them: the robot refuses it, though it passes the band check; the version it plays now reaches them."""
+    base = lab_primitive()
+    model = RobotModel.from_urdf()
+    stroke = PrimitiveStroke(base)
+    targets = stroke.hit_seed + np.random.default_rng(4).normal(0.0, 0.02, (12, 7))
+    promp = base.promp
+    rigid = ProMP(promp.basis_functions, promp.weight_mean, 1e-10 * np.eye(promp.n_weights), promp.noise_cov)
+    collapsed = StrokePrimitive(rigid, base.duration, base.hit_phase, base.joint_names)
+    assert local_gate_problem(collapsed, model, n_sigma=2.0) is None  # the band check alone passes it
+    assert local_gate_problem(base, model, n_sigma=2.0, targets=targets.tolist()) is None
+    problem = local_gate_problem(collapsed, model, n_sigma=2.0, targets=targets.tolist(), reference=base)
+    assert problem is not None and problem.startswith(
+        "it cannot be aimed: conditioned on this robot's 12 most recent hit configurations it reaches 0 inside the "
+        "limits, 11 needed"
+    )
+    # What the robot plays now cannot do better: then nothing more is asked of the new version.
+    assert local_gate_problem(collapsed, model, n_sigma=2.0, targets=targets.tolist(), reference=collapsed) is None
+
+
+def test_the_agent_keeps_the_hit_configurations_it_aimed_at(live: Live, tmp_path: Path) -> None:
+    publish(live.database, live.team.robot_id, lab_primitive())
+    agent = RobotAgent(config(live, tmp_path / "agent"))
+    assert agent.identify(threading.Event())
+    agent.pull(0.0)
+    for _ in range(2):
+        agent.play_one()
+    assert 1 <= len(agent.state.targets) <= 2 and all(len(row) == 7 for row in agent.state.targets)
+    assert AgentState.load(tmp_path / "agent" / "agent.json").targets == agent.state.targets
