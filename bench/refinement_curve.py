@@ -50,16 +50,15 @@ from courtside.bags import EVENT_STRIKE, Recording
 from courtside.demonstrations import demonstration_from_recording, load_demonstrations
 from courtside.kinematics import RobotModel
 from courtside.primitive import StrokePrimitive
-from courtside.promp import WeightPrior
 from courtside.refinement import (
     MAX_CONDITIONING_TARGETS,
     Demonstration,
     demonstration_from_exploration,
     fit_primitive,
     hit_configurations,
-    hold_prior,
     importance_weights,
     kish_effective_sample_size,
+    named_prior,
     refine_primitive,
 )
 from courtside.rubric import SCORES, performance
@@ -302,13 +301,6 @@ def train_round(lab: Lab, primitive: StrokePrimitive, indices: Sequence[int], *,
     return strokes
 
 
-def prior_for(variant: Variant, current: StrokePrimitive) -> WeightPrior | str | None:
-    """The prior the variant refines with (``hold``: ``courtside.refinement.hold_prior``, ν_0 = 10⁶)."""
-    if variant.prior != "hold":
-        return variant.prior
-    return hold_prior(current)
-
-
 def mean_change(a: StrokePrimitive, b: StrokePrimitive) -> float:
     """Largest difference between the two mean strokes over phase, rad."""
     z = np.linspace(0.0, 1.0, 100)
@@ -404,7 +396,7 @@ def run_variant(seed: int, plan: Plan, name: str, primitive: StrokePrimitive) ->
                 rewards,
                 beta=variant.beta,
                 n_eff=variant.n_eff,  # type: ignore[arg-type]
-                prior=prior_for(variant, current),
+                prior=named_prior(variant.prior or "none", current),  # type: ignore[arg-type]
                 max_iter=JOB_MAX_ITER,
                 tol=JOB_TOL,
                 acceleration_limits=model.acceleration_limits[1:] if variant.gate == "aim" else None,
@@ -709,8 +701,7 @@ def summarise(
             f"{c['reward_change']['high']:+.3f}]  Δ success {100 * c['success_change']['value']:+.1f} pts "
             f"[{100 * c['success_change']['low']:+.1f}, {100 * c['success_change']['high']:+.1f}]  published "
             f"{c['published']}, gate refusals {c['gate_refusals']} (aim {c['aim_refusals']}), executed limit "
-            f"violations "
-            f"{c['executed_limit_violations']}"
+            f"violations {c['executed_limit_violations']}"
         )
     lines += ["", "what the method does (means over rounds):"]
     for name, c in comparisons.items():

@@ -12,7 +12,6 @@ Shared by the server's refinement job, the robot and the experiment, so that all
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -25,7 +24,7 @@ from courtside.primitive import StrokePrimitive
 from courtside.promp import FitResult, ProMP, RBFBasis, WeightPrior, validation
 from courtside.promp.em import DEFAULT_MIN_NOISE_VARIANCE, NoiseModel
 from courtside.promp.model import DEFAULT_MAX_ITER, DEFAULT_TOL, NEff, PriorSpec, resolve_n_eff
-from courtside.safety import SafetyReport, check_conditioning, check_primitive, feasible_targets
+from courtside.safety import DEFAULT_MIN_FEASIBLE, SafetyReport, check_conditioning, check_primitive
 
 logger = logging.getLogger(__name__)
 
@@ -207,8 +206,6 @@ def demonstration_from_exploration(
     return Demonstration(phases * primitive.duration, positions, primitive.hit_phase)
 
 
-DEFAULT_MIN_FEASIBLE = 0.9
-"""Fraction of the strokes' hit configurations a refined candidate must still reach inside the limits."""
 MAX_CONDITIONING_TARGETS = 200
 """Hit configurations the conditioning check tries at most (evenly chosen among the strokes)."""
 
@@ -322,19 +319,18 @@ def refine_primitive(
     primitive = StrokePrimitive(fit.promp, duration, hit_phase, base.joint_names)
     safety = check_primitive(primitive, lower=lower, upper=upper, velocity_limits=velocity_limits, n_sigma=n_sigma)
     if acceleration_limits is not None:
-        if not 0.0 <= float(min_feasible) <= 1.0:
-            raise ValueError(f"min_feasible must lie in [0, 1], got {min_feasible!r}")
-        targets = hit_configurations(demos) if targets is None else validation.float_array(targets, "targets", ndim=2)
-        limits = {
-            "lower": lower,
-            "upper": upper,
-            "velocity_limits": velocity_limits,
-            "acceleration_limits": acceleration_limits,
-            "condition_cov": condition_cov,
-        }
-        base_feasible, _, _ = feasible_targets(base, targets, **limits)
-        required = min(math.ceil(float(min_feasible) * len(targets) - 1e-9), int(np.count_nonzero(base_feasible)))
-        safety = safety.with_conditioning(check_conditioning(primitive, targets, required=required, **limits))
+        aimed = check_conditioning(
+            primitive,
+            hit_configurations(demos) if targets is None else targets,
+            lower=lower,
+            upper=upper,
+            velocity_limits=velocity_limits,
+            acceleration_limits=acceleration_limits,
+            min_feasible=min_feasible,
+            reference=base,
+            condition_cov=condition_cov,
+        )
+        safety = safety.with_conditioning(aimed)
     alpha.setflags(write=False)
     logger.info(
         "refinement.refined",

@@ -143,12 +143,7 @@ def performance(
         For an empty or non-rubric score, ``n_bootstrap`` < 1, ``confidence`` outside (0, 1) or ``rng`` that is
         not a ``numpy.random.Generator``.
     """
-    if not isinstance(rng, np.random.Generator):
-        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-    if isinstance(n_bootstrap, bool) or not isinstance(n_bootstrap, int | np.integer) or n_bootstrap < 1:
-        raise ValueError(f"n_bootstrap must be a positive integer, got {n_bootstrap!r}")
-    if isinstance(confidence, bool) or not isinstance(confidence, Real) or not 0.0 < float(confidence) < 1.0:
-        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}")
+    _check_bootstrap(rng, n_bootstrap, confidence)
     values = _rubric_scores(scores)
     n = len(values)
     if n == 0:
@@ -221,12 +216,7 @@ def performance_by_stroke(
     Performance
         ``n`` is the number of strokes.
     """
-    if not isinstance(rng, np.random.Generator):
-        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-    if isinstance(n_bootstrap, bool) or not isinstance(n_bootstrap, int | np.integer) or n_bootstrap < 1:
-        raise ValueError(f"n_bootstrap must be a positive integer, got {n_bootstrap!r}")
-    if isinstance(confidence, bool) or not isinstance(confidence, Real) or not 0.0 < float(confidence) < 1.0:
-        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}")
+    _check_bootstrap(rng, n_bootstrap, confidence)
     # In a fixed order, so that the same strokes and generator give the same intervals whatever order they came in.
     kept = sorted(
         ((profile, int(count)) for profile, count in profiles.items() if count),
@@ -247,6 +237,15 @@ def performance_by_stroke(
         low, high = np.quantile(resampled[:, column] / resampled[:, 0], [alpha / 2.0, 1.0 - alpha / 2.0])
         estimates[name] = Estimate(float(observed[column] / observed[0]), float(low), float(high))
     return Performance(n=n, **estimates)
+
+
+def _check_bootstrap(rng: object, n_bootstrap: object, confidence: object) -> None:
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    if isinstance(n_bootstrap, bool) or not isinstance(n_bootstrap, int | np.integer) or n_bootstrap < 1:
+        raise ValueError(f"n_bootstrap must be a positive integer, got {n_bootstrap!r}")
+    if isinstance(confidence, bool) or not isinstance(confidence, Real) or not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}")
 
 
 def _rubric_scores(scores: ArrayLike) -> NDArray[np.float64]:

@@ -36,6 +36,8 @@ from courtside.promp import validation
 logger = logging.getLogger(__name__)
 
 Quantity = Literal["position", "velocity", "acceleration"]
+DEFAULT_MIN_FEASIBLE = 0.9
+"""Fraction of the hit configurations a new version must reach inside the limits (:func:`check_conditioning`)."""
 DEFAULT_REACH_TOLERANCE = 0.01
 """How far a conditioned stroke may pass from its hit configuration, rad (about 1 cm at the racket per joint)."""
 
@@ -353,16 +355,17 @@ def feasible_targets(
     condition_cov = validation.non_negative_float(condition_cov, "condition_cov")
     reach_tolerance = validation.non_negative_float(reach_tolerance, "reach_tolerance")
     phases = np.linspace(0.0, 1.0, n_steps)
-    hit = np.array([primitive.hit_phase])
+    # The stroke's samples and, last, the hit phase: one evaluation of each conditioned mean.
+    evaluated = np.append(phases, primitive.hit_phase)
     max_reach_error = 0.0
     times = phases * primitive.duration
     feasible = np.zeros(len(points), dtype=bool)
     worst: tuple[Violation, ...] = ()
     for i, target in enumerate(points):
         aimed = promp.condition(primitive.hit_phase, target, cov=condition_cov, duration=primitive.duration)
-        positions, velocities = aimed.mean_trajectory(phases, duration=primitive.duration)
-        at_hit, _ = aimed.mean_trajectory(hit, duration=primitive.duration)
-        miss = float(np.max(np.abs(at_hit[0] - target)))
+        samples, rates = aimed.mean_trajectory(evaluated, duration=primitive.duration)
+        positions, velocities = samples[:-1], rates[:-1]
+        miss = float(np.max(np.abs(samples[-1] - target)))
         max_reach_error = max(max_reach_error, miss)
         report = check_trajectory(
             times,
@@ -388,23 +391,36 @@ def check_conditioning(
     upper: ArrayLike,
     velocity_limits: ArrayLike,
     acceleration_limits: ArrayLike,
-    required: int,
+    required: int | None = None,
+    min_feasible: float = DEFAULT_MIN_FEASIBLE,
+    reference: StrokePrimitive | None = None,
     condition_cov: float = 1e-6,
     n_steps: int = 200,
     reach_tolerance: float = DEFAULT_REACH_TOLERANCE,
 ) -> ConditioningReport:
-    """:func:`feasible_targets`, passed when at least ``required`` targets are feasible."""
-    feasible, worst, max_reach_error = feasible_targets(
-        primitive,
-        targets,
-        lower=lower,
-        upper=upper,
-        velocity_limits=velocity_limits,
-        acceleration_limits=acceleration_limits,
-        condition_cov=condition_cov,
-        n_steps=n_steps,
-        reach_tolerance=reach_tolerance,
-    )
+    """:func:`feasible_targets`, passed when at least ``required`` targets are feasible.
+
+    ``required`` defaults to ⌈``min_feasible`` · n_targets⌉, or to as many as ``reference`` (the version in use)
+    reaches where that is fewer: a new version must do as well as the one it replaces, not meet a standard the
+    robot never met.
+    """
+    options = {
+        "lower": lower,
+        "upper": upper,
+        "velocity_limits": velocity_limits,
+        "acceleration_limits": acceleration_limits,
+        "condition_cov": condition_cov,
+        "n_steps": n_steps,
+        "reach_tolerance": reach_tolerance,
+    }
+    feasible, worst, max_reach_error = feasible_targets(primitive, targets, **options)
+    if required is None:
+        if not 0.0 <= float(min_feasible) <= 1.0:
+            raise ValueError(f"min_feasible must lie in [0, 1], got {min_feasible!r}")
+        required = math.ceil(float(min_feasible) * len(feasible) - 1e-9)
+        if reference is not None:
+            reached, _, _ = feasible_targets(reference, targets, **options)
+            required = min(required, int(np.count_nonzero(reached)))
     required = validation.count(required, "required", minimum=0)
     n_feasible = int(np.count_nonzero(feasible))
     report = ConditioningReport(n_feasible >= required, len(feasible), n_feasible, required, worst, max_reach_error)

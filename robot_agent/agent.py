@@ -25,7 +25,6 @@ from __future__ import annotations
 import fcntl
 import json
 import logging
-import math
 import os
 import secrets
 import sys
@@ -42,8 +41,7 @@ from courtside.bags import EVENT_STRIKE
 from courtside.frames import ARM_JOINT_NAMES
 from courtside.kinematics import RobotModel
 from courtside.primitive import StrokePrimitive
-from courtside.refinement import DEFAULT_MIN_FEASIBLE
-from courtside.safety import check_conditioning, check_primitive, feasible_targets
+from courtside.safety import check_conditioning, check_primitive
 from robot_agent.client import (
     API,
     DEFAULT_MAX_BYTES,
@@ -394,23 +392,20 @@ def local_gate_problem(
         return f"the local safety gate (mean ± {n_sigma:g}σ inside this robot's limits) fails: {worst}"
     if len(targets) == 0:
         return None
-    points = np.asarray(targets, dtype=float)
-    limits = {
-        "lower": model.lower[1:],
-        "upper": model.upper[1:],
-        "velocity_limits": model.velocity_limits[1:],
-        "acceleration_limits": model.acceleration_limits[1:],
-    }
-    required = math.ceil(DEFAULT_MIN_FEASIBLE * len(points) - 1e-9)
-    if reference is not None:
-        reached, _, _ = feasible_targets(reference, points, **limits)
-        required = min(required, int(np.count_nonzero(reached)))
-    aimed = check_conditioning(primitive, points, required=required, **limits)
+    aimed = check_conditioning(
+        primitive,
+        targets,
+        lower=model.lower[1:],
+        upper=model.upper[1:],
+        velocity_limits=model.velocity_limits[1:],
+        acceleration_limits=model.acceleration_limits[1:],
+        reference=reference,
+    )
     if aimed.ok:
         return None
     return (
         f"it cannot be aimed: conditioned on this robot's {aimed.n_targets} most recent hit configurations it reaches "
-        f"{aimed.n_feasible} inside the limits, {required} needed (largest miss {aimed.max_reach_error:.3g} rad)"
+        f"{aimed.n_feasible} inside the limits, {aimed.required} needed (largest miss {aimed.max_reach_error:.3g} rad)"
     )
 
 

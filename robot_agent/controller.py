@@ -143,6 +143,33 @@ class JointTrajectory:
         return ArmCommand(time, self.positions[index], self.velocities[index], self.accelerations[index])
 
 
+def move_to_rest(
+    positions: NDArray[np.float64],
+    velocities: NDArray[np.float64],
+    goal: NDArray[np.float64],
+    start: float,
+    *,
+    config: ControllerConfig,
+    velocity_limits: NDArray[np.float64],
+    acceleration_limits: NDArray[np.float64],
+) -> JointTrajectory:
+    """The quintic from ``positions``/``velocities`` to rest at ``goal`` on the control grid from ``start``, slow
+    enough to stay within ``config.recovery_scale`` of the arm's velocity and acceleration limits (a rest-to-rest
+    quintic peaks at 1.875 d/T in velocity and 5.77 d/T² in acceleration) and no shorter than
+    ``config.recovery_duration``: the recovery after a stroke, and the move to the ready pose before one."""
+    distance = np.abs(goal - positions) + np.abs(velocities) * 0.2
+    scale = config.recovery_scale
+    duration = max(
+        config.recovery_duration,
+        float(np.max(1.875 * distance / (scale * velocity_limits))),
+        float(np.max(np.sqrt(5.77 * distance / (scale * acceleration_limits)))),
+    )
+    period = config.control_period
+    offsets = period * np.arange(math.ceil(duration / period - 1e-9) + 1)
+    samples, rates, accelerations = quintic(positions, velocities, goal, np.zeros_like(goal), duration, offsets)
+    return JointTrajectory(start + offsets, samples, rates, accelerations)
+
+
 def _differentiate(values: NDArray[np.float64], period: float) -> NDArray[np.float64]:
     return np.gradient(values, period, axis=0) if len(values) > 1 else np.zeros_like(values)
 
@@ -754,23 +781,17 @@ class StrokeController:
         self._transition(ControllerState.STRIKING, now, "strike time")
 
     def _recover(self, now: float, reason: str) -> None:
-        period = self.config.control_period
         begin = self._command
         goal = np.array(self.stroke.ready_positions, dtype=float)
-        distance = np.abs(goal - begin.positions) + np.abs(begin.velocities) * 0.2
-        scale = self.config.recovery_scale
-        # A rest-to-rest quintic peaks at 1.875 d/T in velocity and 5.77 d/T² in acceleration.
-        duration = max(
-            self.config.recovery_duration,
-            float(np.max(1.875 * distance / (scale * self._velocity_limits))),
-            float(np.max(np.sqrt(5.77 * distance / (scale * self._acceleration_limits)))),
+        trajectory = move_to_rest(
+            begin.positions,
+            begin.velocities,
+            goal,
+            now,
+            config=self.config,
+            velocity_limits=self._velocity_limits,
+            acceleration_limits=self._acceleration_limits,
         )
-        n = math.ceil(duration / period - 1e-9) + 1
-        offsets = period * np.arange(n)
-        positions, velocities, accelerations = quintic(
-            begin.positions, begin.velocities, goal, np.zeros(N_ARM_JOINTS), duration, offsets
-        )
-        trajectory = JointTrajectory(now + offsets, positions, velocities, accelerations)
         if not self._safe(trajectory, now, "recovery"):
             return
         self.trajectory = trajectory

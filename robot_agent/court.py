@@ -39,7 +39,7 @@ from robot_agent.controller import (
     JointTrajectory,
     Stroke,
     StrokeController,
-    quintic,
+    move_to_rest,
 )
 from robot_agent.ekf import BallEKF
 from robot_agent.interfaces import Arm, ArmState, BallSensor, Chair, Clock
@@ -361,24 +361,17 @@ class HardwareCourt:
         already there at rest."""
         if _at_rest(state, goal):
             return None
-        config = self.controller_config
         model = self.model
         velocity_limits, acceleration_limits = model.velocity_limits[1:], model.acceleration_limits[1:]
-        distance = np.abs(goal - state.positions) + np.abs(state.velocities) * 0.2
-        scale = config.recovery_scale
-        # As the controller's recovery: a rest-to-rest quintic peaks at 1.875 d/T in velocity, 5.77 d/T² in
-        # acceleration.
-        duration = max(
-            config.recovery_duration,
-            float(np.max(1.875 * distance / (scale * velocity_limits))),
-            float(np.max(np.sqrt(5.77 * distance / (scale * acceleration_limits)))),
+        trajectory = move_to_rest(  # as the controller's recovery
+            state.positions,
+            state.velocities,
+            goal,
+            self.clock.now(),
+            config=self.controller_config,
+            velocity_limits=velocity_limits,
+            acceleration_limits=acceleration_limits,
         )
-        period = config.control_period
-        offsets = period * np.arange(math.ceil(duration / period - 1e-9) + 1)
-        positions, velocities, accelerations = quintic(
-            state.positions, state.velocities, goal, np.zeros_like(goal), duration, offsets
-        )
-        trajectory = JointTrajectory(self.clock.now() + offsets, positions, velocities, accelerations)
         report = check_trajectory(
             trajectory.times,
             trajectory.positions,
@@ -391,7 +384,7 @@ class HardwareCourt:
         if not report.ok:
             worst = "; ".join(f"{v.joint} {v.quantity} {v.value:.3g} beyond {v.limit:.3g}" for v in report.violations)
             raise NotReadyError(f"the move to the ready pose would violate the joint limits: {worst}")
-        return _Move(trajectory, duration)
+        return _Move(trajectory, trajectory.end - trajectory.start)
 
 
 def _at_rest(state: ArmState, goal: NDArray[np.float64]) -> bool:

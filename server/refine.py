@@ -186,8 +186,7 @@ def run_refinement(context: JobContext) -> RefineOutcome:
         source=source,
     )
     model = robot_model(urdf)
-    lower, upper, velocity = versions.limits_for(model, tuple(base_primitive.joint_names))
-    columns = [model.joint_names.index(name) for name in base_primitive.joint_names]
+    lower, upper, velocity, acceleration = versions.limits_for(model, tuple(base_primitive.joint_names))
     result = refine_primitive(
         base_primitive,
         demos,
@@ -201,7 +200,7 @@ def run_refinement(context: JobContext) -> RefineOutcome:
         upper=upper,
         velocity_limits=velocity,
         n_sigma=request.n_sigma,
-        acceleration_limits=model.acceleration_limits[columns],  # and the candidate can still be aimed
+        acceleration_limits=acceleration,  # and the candidate can still be aimed
         targets=targets,
     )
     context.log(

@@ -52,15 +52,23 @@ def parse_primitive(document: str | dict[str, Any]) -> StrokePrimitive:
     return primitive
 
 
-def limits_for(model: RobotModel, joint_names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The robot's position and velocity limits of ``joint_names`` (matched by name), each shape (len(names),)."""
+def limits_for(
+    model: RobotModel, joint_names: tuple[str, ...]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The robot's position, velocity and acceleration limits of ``joint_names`` (matched by name), each shape
+    (len(names),)."""
     columns = [model.joint_names.index(name) for name in joint_names]
-    return model.lower[columns], model.upper[columns], model.velocity_limits[columns]
+    return (
+        model.lower[columns],
+        model.upper[columns],
+        model.velocity_limits[columns],
+        model.acceleration_limits[columns],
+    )
 
 
 def safety_report(primitive: StrokePrimitive, model: RobotModel, *, n_sigma: float = DEFAULT_N_SIGMA) -> dict[str, Any]:
     """The safety gate's report (mean and ±n_sigma σ positions and velocities inside the robot's limits)."""
-    lower, upper, velocity = limits_for(model, tuple(primitive.joint_names))
+    lower, upper, velocity, _ = limits_for(model, tuple(primitive.joint_names))
     report = check_primitive(primitive, lower=lower, upper=upper, velocity_limits=velocity, n_sigma=n_sigma)
     return report.to_dict()
 
