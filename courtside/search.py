@@ -39,6 +39,7 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
+from courtside import validation
 from courtside.aim import AIM_BOUNDS, AIM_PARAMETERS, StrokeAim
 
 Weighting = Literal["softmax", "rank", "reps"]
@@ -55,28 +56,6 @@ MAX_ABS_Z = 10.0
 """Weight-space coordinates beyond this many conditioned standard deviations are refused."""
 MIN_STEP, MAX_STEP = 1e-3, 3.0
 """σ is kept in this range: exploration never quite stops, and never exceeds three times its start."""
-
-
-def _finite(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return number
-
-
-def _matrix(value: Any, name: str, shape: tuple[int, ...]) -> NDArray[np.float64]:
-    try:
-        array = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be an array of numbers") from exc
-    if array.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be finite")
-    array.setflags(write=False)
-    return array
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,12 +91,12 @@ class SearchDistribution:
             raise ValueError(f"search basis must have shape (k, n_weights) with k <= {MAX_DIRECTIONS}")
         k = basis.shape[0]
         d = len(AIM_PARAMETERS) + k
-        basis = _matrix(basis, "search basis", basis.shape)
-        mean = _matrix(self.mean, "search mean", (d,))
+        basis = validation.finite_array(basis, "search basis", basis.shape, read_only=True)
+        mean = validation.finite_array(self.mean, "search mean", (d,), read_only=True)
         StrokeAim.from_vector(mean[: len(AIM_PARAMETERS)])  # the nominal aim must be a real stroke's
         if np.any(np.abs(mean[len(AIM_PARAMETERS) :]) > MAX_ABS_Z):
             raise ValueError(f"search mean's weight coordinates must lie within ±{MAX_ABS_Z:g}")
-        cov = _matrix(self.cov, "search cov", (d, d))
+        cov = validation.finite_array(self.cov, "search cov", (d, d), read_only=True)
         if not np.allclose(cov, cov.T, rtol=1e-9, atol=1e-12):
             raise ValueError("search cov must be symmetric")
         try:
@@ -128,11 +107,11 @@ class SearchDistribution:
         bounds = np.array([AIM_BOUNDS[name][1] - AIM_BOUNDS[name][0] for name in AIM_PARAMETERS])
         if np.any(scales[: len(AIM_PARAMETERS)] > bounds) or np.any(scales[len(AIM_PARAMETERS) :] > MAX_ABS_Z):
             raise ValueError("search cov is wider than the aim bounds allow")
-        step = _finite(self.step, "search step")
+        step = validation.finite(self.step, "search step")
         if not MIN_STEP <= step <= MAX_STEP:
             raise ValueError(f"search step must lie in [{MIN_STEP:g}, {MAX_STEP:g}], got {step!r}")
         path = np.zeros(d) if np.size(self.path) == 0 else self.path
-        path = _matrix(path, "search path", (d,))
+        path = validation.finite_array(path, "search path", (d,), read_only=True)
         if isinstance(self.generation, bool) or not isinstance(self.generation, int | np.integer):
             raise ValueError("search generation must be an integer")
         if self.generation < 0:
@@ -314,9 +293,7 @@ def reps_temperature(rewards: ArrayLike, prior: ArrayLike, kl_bound: float) -> f
     """
     r = np.asarray(rewards, dtype=float)
     q = np.asarray(prior, dtype=float)
-    epsilon = _finite(kl_bound, "kl_bound")
-    if epsilon <= 0.0:
-        raise ValueError(f"kl_bound must be positive, got {kl_bound!r}")
+    epsilon = validation.positive(kl_bound, "kl_bound")
     spread = float(r.max() - r.min())
     if spread <= 0.0:
         return math.inf  # all rewards equal: any temperature gives the prior
@@ -352,9 +329,7 @@ def search_weights(
         raise ValueError("rewards must be finite and ratios finite and non-negative")
     rho = rho / rho.sum()
     if weighting == "softmax":
-        beta = _finite(beta, "beta")
-        if beta < 0.0:
-            raise ValueError(f"beta must be non-negative, got {beta!r}")
+        beta = validation.non_negative(beta, "beta")
         raw = rho * np.exp(beta * (r - r.max()))
     elif weighting == "rank":
         raw = rho * rank_weights(r)
@@ -439,7 +414,7 @@ def update_search(
         raise ValueError(f"rewards must hold one reward per sample ({n}), got shape {r.shape}")
     if not (np.all(np.isfinite(points)) and np.all(np.isfinite(r))):
         raise ValueError("search samples and rewards must be finite")
-    mean_rate = _finite(mean_rate, "mean_rate")
+    mean_rate = validation.finite(mean_rate, "mean_rate")
     if not 0.0 < mean_rate <= 1.0:
         raise ValueError(f"mean_rate must lie in (0, 1], got {mean_rate!r}")
     ratios = importance_ratios(current.log_density(points), behaviour_log_density)

@@ -33,6 +33,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from courtside import validation
 from courtside.bags import EVENT_STRIKE
 from courtside.frames import ARM_JOINT_NAMES
 from courtside.kinematics import RobotModel
@@ -115,13 +116,9 @@ class AgentConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         for name in ("n_sigma", "poll_wait", "retry_cap"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0.0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
+            validation.positive(getattr(self, name), name)
         for name in ("drain_timeout", "interval"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+            validation.non_negative(getattr(self, name), name)
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ from typing import cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from courtside import validation
 from courtside.frames import BALL_RADIUS, GRAVITY, Plane
 
 BALL_MASS = 0.0577
@@ -75,17 +76,6 @@ _EYE9 = np.eye(9)
 _EYE9.setflags(write=False)
 _CROSS_TOL = 1e-12
 _MAX_EVENTS_PER_STEP = 64
-
-
-def _finite_number(value: object, what: str) -> float:
-    try:
-        # Any object is tried: float() raises TypeError for those it cannot convert, reported below.
-        number = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be a finite number, got {value!r}") from None
-    if not math.isfinite(number):
-        raise ValueError(f"{what} must be a finite number, got {value!r}")
-    return number
 
 
 @dataclass(frozen=True)
@@ -135,7 +125,7 @@ class BallParameters:
             "restitution_std",
             "friction_std",
         ):
-            value = _finite_number(getattr(self, name), f"ball parameter {name}")
+            value = validation.finite(getattr(self, name), f"ball parameter {name}")
             if value < 0.0:
                 raise ValueError(f"ball parameter {name} must not be negative, got {value}")
             object.__setattr__(self, name, value)
@@ -206,8 +196,8 @@ class BallMeasurement:
     received: float
 
     def __post_init__(self) -> None:
-        stamp = _finite_number(self.stamp, "measurement stamp")
-        received = _finite_number(self.received, "measurement received time")
+        stamp = validation.finite(self.stamp, "measurement stamp")
+        received = validation.finite(self.received, "measurement received time")
         if received < stamp:
             raise ValueError(f"measurement received at {received} s, before its capture stamp {stamp} s")
         if not isinstance(self.camera, str) or not self.camera:
@@ -311,7 +301,7 @@ class BallFlight:
         self.params = BallParameters() if params is None else params
         if not isinstance(self.params, BallParameters):
             raise ValueError("params must be a BallParameters")
-        step = _finite_number(max_step, "max_step")
+        step = validation.finite(max_step, "max_step")
         if step <= 0.0:
             raise ValueError(f"max_step must be positive, got {step}")
         self.max_step = step
@@ -329,8 +319,8 @@ class BallFlight:
 
     @staticmethod
     def _interval(t0: float, t1: float) -> tuple[float, float]:
-        start = _finite_number(t0, "t0")
-        end = _finite_number(t1, "t1")
+        start = validation.finite(t0, "t0")
+        end = validation.finite(t1, "t1")
         if end < start:
             raise ValueError(f"t1 must not be before t0 (t0={start}, t1={end})")
         return start, end
@@ -355,7 +345,7 @@ class BallFlight:
     def step(self, state: ArrayLike, dt: float) -> NDArray[np.float64]:
         """State after ``dt`` seconds (dt ≥ 0), bounces included. ``state`` has shape (6,) or (9,)."""
         x = self._state_list(state)
-        h = _finite_number(dt, "dt")
+        h = validation.finite(dt, "dt")
         if h < 0.0:
             raise ValueError(f"dt must not be negative, got {h}")
         return np.array(self._flow(x, 0.0, h).state)
@@ -378,7 +368,7 @@ class BallFlight:
             States at those times; bounces between samples are located exactly inside the integration.
         """
         start, end = self._interval(t0, t1)
-        interval = _finite_number(dt, "dt")
+        interval = validation.finite(dt, "dt")
         if interval <= 0.0:
             raise ValueError(f"dt must be positive, got {interval}")
         n_steps = math.floor((end - start) / interval * (1.0 + 1e-12)) + 1
@@ -419,7 +409,7 @@ class BallFlight:
         """
         start, end = self._interval(t0, t1)
         x = self._state_list(state)
-        q = _finite_number(process_noise, "process_noise")
+        q = validation.finite(process_noise, "process_noise")
         if q < 0.0:
             raise ValueError(f"process_noise must not be negative, got {q}")
         flow = self._flow(x, start, end, covariance=self._covariance(covariance, len(x)), q=q)
@@ -451,13 +441,13 @@ class BallFlight:
         """
         if not isinstance(plane, Plane):
             raise ValueError("plane must be a courtside.frames.Plane")
-        start = _finite_number(t0, "t0")
-        span = _finite_number(horizon, "horizon")
+        start = validation.finite(t0, "t0")
+        span = validation.finite(horizon, "horizon")
         if span <= 0.0:
             raise ValueError(f"horizon must be positive, got {span}")
         x = self._state_list(state)
         cov = None if covariance is None else self._covariance(covariance, len(x))
-        q = _finite_number(process_noise, "process_noise")
+        q = validation.finite(process_noise, "process_noise")
         if q < 0.0:
             raise ValueError(f"process_noise must not be negative, got {q}")
         return self._crossing(x, start, plane, span, cov, q)
@@ -906,14 +896,14 @@ class FlightPath:
     ) -> None:
         self.flight = flight
         self.t0, self.t1 = BallFlight._interval(t0, t1)
-        self.knot_interval = _finite_number(knot_interval, "knot_interval")
+        self.knot_interval = validation.finite(knot_interval, "knot_interval")
         if self.knot_interval <= 0.0:
             raise ValueError(f"knot_interval must be positive, got {self.knot_interval}")
         self._times, self._states = flight.simulate(state, self.t0, self.t1, self.knot_interval)
 
     def state(self, t: float) -> NDArray[np.float64] | None:
         """Full state at time t, or None outside [t0, t1]."""
-        time = _finite_number(t, "t")
+        time = validation.finite(t, "t")
         if time < self.t0 or time > self.t1:
             return None
         i = min(int((time - self.t0) / self.knot_interval), len(self._times) - 1)

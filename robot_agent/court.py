@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from courtside import validation
 from courtside.frames import ARM_JOINT_NAMES
 from courtside.kinematics import RobotModel
 from courtside.safety import check_trajectory
@@ -155,13 +156,6 @@ CourtFactory = Callable[[str], Court]
 """Builds the court of the robot with the given name (the name every recording carries)."""
 
 
-def _positive(value: float, what: str) -> float:
-    number = float(value)
-    if not (math.isfinite(number) and number > 0.0):
-        raise ValueError(f"{what} must be positive, got {value!r}")
-    return number
-
-
 class HardwareCourt:
     """The court of a real robot: the stroke controller on the robot's drivers, in the robot's time.
 
@@ -227,10 +221,10 @@ class HardwareCourt:
         self.robot = robot
         self.rng = rng
         self.flight = BallFlight() if flight is None else flight
-        self.ball_timeout = _positive(ball_timeout, "ball timeout")
-        self.max_duration = _positive(max_duration, "max duration")
+        self.ball_timeout = validation.positive(ball_timeout, "ball timeout")
+        self.max_duration = validation.positive(max_duration, "max duration")
         self.chair_home = None if chair_home is None else float(chair_home)
-        self.ready_timeout = _positive(ready_timeout, "ready timeout")
+        self.ready_timeout = validation.positive(ready_timeout, "ready timeout")
 
     def play(
         self,

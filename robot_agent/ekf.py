@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from scipy.linalg import cho_factor, cho_solve
 from scipy.stats import chi2
 
+from courtside import validation
 from courtside.frames import GRAVITY, Plane
 from robot_agent.ball import BallFlight, BallMeasurement
 
@@ -173,41 +174,27 @@ class BallEKF:
         self.flight = BallFlight() if flight is None else flight
         if not isinstance(self.flight, BallFlight):
             raise ValueError("flight must be a BallFlight")
-        self.process_noise = self._non_negative("process_noise", process_noise)
+        self.process_noise = validation.non_negative(process_noise, "process_noise")
         if not 0.0 < float(gate_probability) < 1.0:
             raise ValueError(f"gate_probability must be in (0, 1), got {gate_probability!r}")
         self.gate_probability = float(gate_probability)
         if not isinstance(n_init, int) or n_init < 3:
             raise ValueError(f"n_init must be an integer of at least 3, got {n_init!r}")
         self.n_init = n_init
-        self.lost_after = self._positive("lost_after", lost_after)
-        self.max_delay = self._non_negative("max_delay", max_delay)
+        self.lost_after = validation.positive(lost_after, "lost_after")
+        self.max_delay = validation.non_negative(max_delay, "max_delay")
         if not isinstance(max_gated, int) or max_gated < 1:
             raise ValueError(f"max_gated must be a positive integer, got {max_gated!r}")
         self.max_gated = max_gated
         self.estimate_spin = bool(estimate_spin)
-        across, along = (self._non_negative("spin_std", s) for s in spin_std)
+        across, along = (validation.non_negative(s, "spin_std") for s in spin_std)
         self.spin_std = (across, along)
-        self.stamp_std = self._non_negative("stamp_std", stamp_std)
+        self.stamp_std = validation.non_negative(stamp_std, "stamp_std")
         self._stamp_var = self.stamp_std**2
-        self.horizon = self._positive("horizon", horizon)
+        self.horizon = validation.positive(horizon, "horizon")
         self.n_states = 9 if self.estimate_spin else 6
         self._gate = float(chi2.ppf(self.gate_probability, 3))
         self.reset()
-
-    @staticmethod
-    def _positive(name: str, value: float) -> float:
-        number = float(value)
-        if not math.isfinite(number) or number <= 0.0:
-            raise ValueError(f"{name} must be a positive number, got {value!r}")
-        return number
-
-    @staticmethod
-    def _non_negative(name: str, value: float) -> float:
-        number = float(value)
-        if not math.isfinite(number) or number < 0.0:
-            raise ValueError(f"{name} must be a non-negative number, got {value!r}")
-        return number
 
     # ------------------------------------------------------------------ public state
     @property
@@ -471,9 +458,7 @@ class BallEKF:
     def predict(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Mean and covariance at time ``t`` (≥ ``time``), bounces included; the filter is not changed."""
         x, P, now = self._require_track()
-        target = float(t)
-        if not math.isfinite(target):
-            raise ValueError(f"t must be a finite number, got {t!r}")
+        target = validation.finite(t, "t")
         if target < now:
             raise ValueError(f"cannot predict backward: t={target} s is before the filter time {now} s")
         flow = self.flight._flow(list(x), now, target, covariance=P, q=self.process_noise)

@@ -33,6 +33,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
+from courtside import validation
 from courtside.frames import ARM_JOINT_NAMES
 from courtside.kinematics import RobotModel
 
@@ -137,22 +138,6 @@ def to_chair_frame(point: ArrayLike, chair_position: float) -> NDArray[np.float6
         raise ValueError(f"point must have shape (3,), got shape {chair_point.shape}")
     chair_point[1] -= chair_position
     return chair_point
-
-
-def _vector(value: ArrayLike, name: str, size: int) -> NDArray[np.float64]:
-    array = np.asarray(value, dtype=float)
-    if array.shape != (size,):
-        raise ValueError(f"{name} must have shape ({size},), got shape {array.shape}")
-    if np.count_nonzero(np.isfinite(array)) != size:
-        raise ValueError(f"{name} must be finite")
-    return array
-
-
-def _positive(value: float, name: str) -> float:
-    number = float(value)
-    if not (math.isfinite(number) and number > 0.0):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    return number
 
 
 def _bound_vector(value: ArrayLike, name: str) -> NDArray[np.float64]:
@@ -260,7 +245,7 @@ def _joint_weights(joint_weights: ArrayLike | None) -> NDArray[np.float64] | Non
     """The weights ``W`` of ``[r, q1..q7]``, checked; None (the plain pseudo-inverse) without them."""
     if joint_weights is None:
         return None
-    weights = _vector(joint_weights, "joint_weights", N_DOF)
+    weights = validation.vector(joint_weights, "joint_weights", N_DOF)
     if not np.all((weights >= 1e-6) & (weights <= 1e6)):
         raise ValueError("joint_weights must all be positive, between 1e-6 and 1e6")
     return weights
@@ -272,11 +257,15 @@ def _normal_goal(
     """The unit normal target, its weight and the cosine of its tolerance; (None, 0, 1) without a target."""
     if normal_target is None:
         return None, 0.0, 1.0
-    goal = _vector(normal_target, "normal_target", 3)
+    goal = validation.vector(normal_target, "normal_target", 3)
     length = float(np.linalg.norm(goal))
     if length < 1e-12:
         raise ValueError("normal_target must not be zero")
-    return goal / length, _positive(normal_weight, "normal_weight"), math.cos(_positive(normal_tol, "normal_tol"))
+    return (
+        goal / length,
+        validation.positive(normal_weight, "normal_weight"),
+        math.cos(validation.positive(normal_tol, "normal_tol")),
+    )
 
 
 def clipped_ik(
@@ -331,18 +320,16 @@ def clipped_ik(
     tol, max_iter, damping = options.tol, options.max_iter, options.damping
     error_damping, hold_saturated, joint_weights = options.error_damping, options.hold_saturated, options.joint_weights
     normal_weight, normal_tol = options.normal_weight, options.normal_tol
-    target = _vector(x_d, "x_d", 3)
-    seed = _vector(q_seed, "q_seed", N_ARM)
+    target = validation.vector(x_d, "x_d", 3)
+    seed = validation.vector(q_seed, "q_seed", N_ARM)
     chair = float(chair_position)
     if not math.isfinite(chair):
         raise ValueError("chair_position must be finite")
-    tolerance = _positive(tol, "tol")
+    tolerance = validation.positive(tol, "tol")
     lam = float(damping)
     if not (math.isfinite(lam) and lam >= MIN_DAMPING):
         raise ValueError(f"damping must be at least {MIN_DAMPING} m (it keeps singular steps finite), got {damping!r}")
-    error_damping = float(error_damping)
-    if not (math.isfinite(error_damping) and error_damping >= 0.0):
-        raise ValueError(f"error_damping must be a non-negative number, got {error_damping!r}")
+    error_damping = validation.non_negative(error_damping, "error_damping")
     if isinstance(max_iter, bool) or not isinstance(max_iter, int | np.integer) or max_iter < 0:
         raise ValueError(f"max_iter must be a non-negative integer, got {max_iter!r}")
     lower, upper = _limit_box(model, seed, r_limits, dq_limits, chair)

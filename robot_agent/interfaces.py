@@ -10,7 +10,6 @@ Time is float seconds on the robot's clock (``Clock.now()``). Joint arrays of th
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
@@ -18,30 +17,13 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from courtside import validation
 from courtside.frames import ARM_JOINT_NAMES
 
 if TYPE_CHECKING:
     from robot_agent.ball import BallMeasurement
 
 N_ARM_JOINTS = len(ARM_JOINT_NAMES)
-
-
-def _arm_vector(value: ArrayLike, what: str) -> NDArray[np.float64]:
-    array = np.array(value, dtype=float)
-    if array.shape != (N_ARM_JOINTS,):
-        raise ValueError(f"{what} must have shape ({N_ARM_JOINTS},), got {np.shape(value)}")
-    # The sum of finite values is finite short of overflow: confirm element-wise only then.
-    if not math.isfinite(float(array.sum())) and not np.isfinite(array).all():
-        raise ValueError(f"{what} must be finite")
-    array.setflags(write=False)
-    return array
-
-
-def _finite(value: float, what: str) -> float:
-    number = float(value)
-    if not math.isfinite(number):
-        raise ValueError(f"{what} must be finite")
-    return number
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,9 +45,10 @@ class ArmState:
     velocities: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "stamp", _finite(self.stamp, "arm state stamp"))
-        object.__setattr__(self, "positions", _arm_vector(self.positions, "arm state positions"))
-        object.__setattr__(self, "velocities", _arm_vector(self.velocities, "arm state velocities"))
+        object.__setattr__(self, "stamp", validation.finite(self.stamp, "arm state stamp"))
+        for name in ("positions", "velocities"):
+            array = validation.vector(getattr(self, name), f"arm state {name}", N_ARM_JOINTS, read_only=True)
+            object.__setattr__(self, name, array)
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,10 +73,10 @@ class ArmCommand:
     accelerations: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "stamp", _finite(self.stamp, "arm command stamp"))
-        object.__setattr__(self, "positions", _arm_vector(self.positions, "arm command positions"))
-        object.__setattr__(self, "velocities", _arm_vector(self.velocities, "arm command velocities"))
-        object.__setattr__(self, "accelerations", _arm_vector(self.accelerations, "arm command accelerations"))
+        object.__setattr__(self, "stamp", validation.finite(self.stamp, "arm command stamp"))
+        for name in ("positions", "velocities", "accelerations"):
+            array = validation.vector(getattr(self, name), f"arm command {name}", N_ARM_JOINTS, read_only=True)
+            object.__setattr__(self, name, array)
 
     @classmethod
     def hold(cls, stamp: float, positions: ArrayLike) -> ArmCommand:
@@ -111,9 +94,9 @@ class ChairState:
     velocity: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "stamp", _finite(self.stamp, "chair state stamp"))
-        object.__setattr__(self, "position", _finite(self.position, "chair position"))
-        object.__setattr__(self, "velocity", _finite(self.velocity, "chair velocity"))
+        object.__setattr__(self, "stamp", validation.finite(self.stamp, "chair state stamp"))
+        object.__setattr__(self, "position", validation.finite(self.position, "chair position"))
+        object.__setattr__(self, "velocity", validation.finite(self.velocity, "chair velocity"))
 
 
 @runtime_checkable

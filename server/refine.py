@@ -40,6 +40,7 @@ from sqlalchemy.orm import Session
 
 from courtside.bags import EVENT_STRIKE
 from courtside.primitive import StrokePrimitive
+from courtside.promp.document import number_array
 from courtside.refinement import (
     MAX_CONDITIONING_TARGETS,
     Demonstration,
@@ -208,13 +209,11 @@ def _strike(events: list[Any]) -> dict[str, Any]:
 
 
 def _finite_vector(values: Any, length: int) -> np.ndarray | None:
-    """``values`` as a float array when it is a list of ``length`` finite numbers, else None."""
-    if not isinstance(values, list) or len(values) != length:
+    """``values`` as a float array when it is a JSON list of ``length`` finite numbers, else None."""
+    try:
+        return number_array(values, "a recorded vector", (length,))
+    except ValueError:
         return None
-    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
-        return None
-    vector = np.array(values, dtype=float)
-    return vector if np.all(np.isfinite(vector)) else None
 
 
 def _weight_deviation(events: list[Any], n_weights: int) -> np.ndarray | None:

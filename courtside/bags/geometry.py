@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -10,17 +9,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from courtside.bags.model import EVENT_RECORDING, TOPIC_EVENTS, BagError, Recording, StrokeEvent, _float_array
+from courtside import validation
+from courtside.bags.model import EVENT_RECORDING, TOPIC_EVENTS, BagError, Recording, StrokeEvent
 from courtside.frames import Plane
-
-
-def _finite(value: Any, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise ValueError(f"{what} must be a number, got {value!r}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise ValueError(f"{what} must be finite, got {value!r}")
-    return number
 
 
 @dataclass(frozen=True)
@@ -34,7 +25,7 @@ class Net:
 
     def __post_init__(self) -> None:
         for name in ("x", "height", "y_min", "y_max"):
-            object.__setattr__(self, name, _finite(getattr(self, name), f"net {name}"))
+            object.__setattr__(self, name, validation.finite(getattr(self, name), f"net {name}"))
         if self.height <= 0.0:
             raise ValueError(f"net height must be positive, got {self.height}")
         if self.y_min >= self.y_max:
@@ -54,9 +45,9 @@ class Pillar:
     height: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "position", _float_array(self.position, (2,), "pillar position"))
+        object.__setattr__(self, "position", validation.vector(self.position, "pillar position", 2, read_only=True))
         for name in ("radius", "height"):
-            value = _finite(getattr(self, name), f"pillar {name}")
+            value = validation.finite(getattr(self, name), f"pillar {name}")
             if value <= 0.0:
                 raise ValueError(f"pillar {name} must be positive, got {value}")
             object.__setattr__(self, name, value)

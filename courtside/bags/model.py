@@ -11,6 +11,8 @@ from typing import Any, Literal, cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from courtside import validation
+
 TOPIC_JOINT_STATES = "/joint_states"
 TOPIC_JOINT_COMMANDS = "/joint_commands"
 TOPIC_BALL_MEASUREMENTS = "/ball/measurements"
@@ -69,21 +71,6 @@ class BagError(ValueError):
 
 # --------------------------------------------------------------------------------------------------------------
 # Validation helpers shared by the dataclasses
-
-
-def _float_array(value: ArrayLike, shape: tuple[int, ...], what: str) -> NDArray[np.float64]:
-    """A read-only float64 copy of ``value`` with exactly ``shape`` and only finite entries."""
-    try:
-        array = np.array(value, dtype=np.float64, copy=True, order="C")
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{what} must be an array of numbers with shape {shape}") from exc
-    if array.shape != shape:
-        raise ValueError(f"{what} must have shape {shape}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        where = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
-        raise ValueError(f"{what} must be finite; found {array[where]} at index {where}")
-    array.setflags(write=False)
-    return array
 
 
 def _stamp_array(value: ArrayLike, what: str = "stamps") -> NDArray[np.float64]:
@@ -229,10 +216,10 @@ class JointStateSeries:
         shape = (len(stamps), len(names))
         object.__setattr__(self, "stamps", stamps)
         object.__setattr__(self, "names", names)
-        object.__setattr__(self, "positions", _float_array(self.positions, shape, "joint positions"))
-        object.__setattr__(self, "velocities", _float_array(self.velocities, shape, "joint velocities"))
-        if self.efforts is not None:
-            object.__setattr__(self, "efforts", _float_array(self.efforts, shape, "joint efforts"))
+        arrays = ("positions", "velocities") if self.efforts is None else ("positions", "velocities", "efforts")
+        for name in arrays:
+            array = validation.finite_array(getattr(self, name), f"joint {name}", shape, read_only=True)
+            object.__setattr__(self, name, array)
 
     def __len__(self) -> int:
         return len(self.stamps)
@@ -288,7 +275,8 @@ class BallMeasurementSeries:
             raise ValueError(f"need one camera name per measurement: {len(cameras)} names for {len(stamps)} stamps")
         object.__setattr__(self, "stamps", stamps)
         object.__setattr__(self, "cameras", cameras)
-        object.__setattr__(self, "positions", _float_array(self.positions, (len(stamps), 3), "measured positions"))
+        positions = validation.finite_array(self.positions, "measured positions", (len(stamps), 3), read_only=True)
+        object.__setattr__(self, "positions", positions)
 
     def __len__(self) -> int:
         return len(self.stamps)
@@ -323,15 +311,16 @@ class BallEstimateSeries:
     def __post_init__(self) -> None:
         stamps = _stamp_array(self.stamps, "estimate stamps")
         n = len(stamps)
-        covariances = _float_array(self.covariances, (n, 6, 6), "estimate covariances")
+        covariances = validation.finite_array(self.covariances, "estimate covariances", (n, 6, 6), read_only=True)
         scale = np.maximum(np.max(np.abs(covariances), axis=(1, 2)), 1.0) if n else np.zeros(0)
         asymmetry = np.max(np.abs(covariances - covariances.transpose(0, 2, 1)), axis=(1, 2)) if n else np.zeros(0)
         if np.any(asymmetry > 1e-6 * scale):
             i = int(np.argmax(asymmetry > 1e-6 * scale))
             raise ValueError(f"estimate covariances must be symmetric; estimate {i} is not")
         object.__setattr__(self, "stamps", stamps)
-        object.__setattr__(self, "positions", _float_array(self.positions, (n, 3), "estimated positions"))
-        object.__setattr__(self, "velocities", _float_array(self.velocities, (n, 3), "estimated velocities"))
+        for name in ("positions", "velocities"):
+            array = validation.finite_array(getattr(self, name), f"estimated {name}", (n, 3), read_only=True)
+            object.__setattr__(self, name, array)
         object.__setattr__(self, "covariances", covariances)
 
     def __len__(self) -> int:

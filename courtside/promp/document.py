@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from courtside import validation
+
 
 def canonical_json(value: Any) -> str:
     """The canonical encoding of a JSON value."""
@@ -127,7 +129,5 @@ def integer(value: Any, name: str) -> int:
 
 
 def number(value: Any, name: str) -> float:
-    """A finite JSON number (booleans refused)."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    return float(value)
+    """A finite JSON number (booleans refused): :func:`courtside.validation.finite`."""
+    return validation.finite(value, name)

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from courtside import validation
 from robot_agent.ball import BallMeasurement
 
 Trajectory = Callable[[float], ArrayLike | None]
@@ -73,20 +74,6 @@ class SampledTrajectory:
         t0, t1 = times[i - 1], times[i]
         w = (t - t0) / (t1 - t0)
         return (1.0 - w) * self._positions[i - 1] + w * self._positions[i]
-
-
-def _positive(name: str, value: float) -> float:
-    number = float(value)
-    if not math.isfinite(number) or number <= 0.0:
-        raise ValueError(f"camera {name} must be a positive number, got {value!r}")
-    return number
-
-
-def _non_negative(name: str, value: float) -> float:
-    number = float(value)
-    if not math.isfinite(number) or number < 0.0:
-        raise ValueError(f"camera {name} must be a non-negative number, got {value!r}")
-    return number
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,14 +147,11 @@ class StereoCamera:
         object.__setattr__(self, "position", position)
         object.__setattr__(self, "rotation", rotation)
         for name in ("rate", "focal_length", "baseline", "disparity_noise", "pixel_noise", "max_range"):
-            object.__setattr__(self, name, _positive(name, getattr(self, name)))
+            object.__setattr__(self, name, validation.positive(getattr(self, name), f"camera {name}"))
         for name in ("latency", "latency_jitter"):
-            object.__setattr__(self, name, _non_negative(name, getattr(self, name)))
+            object.__setattr__(self, name, validation.non_negative(getattr(self, name), f"camera {name}"))
         for name in ("clock_offset", "phase"):
-            value = float(getattr(self, name))
-            if not math.isfinite(value):
-                raise ValueError(f"camera {name} must be finite, got {value!r}")
-            object.__setattr__(self, name, value)
+            object.__setattr__(self, name, validation.finite(getattr(self, name), f"camera {name}"))
         if self.latency < self.clock_offset:
             raise ValueError(
                 f"camera {self.name}: latency {self.latency} s is shorter than its clock offset {self.clock_offset} s,"

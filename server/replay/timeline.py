@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from courtside import validation
+
 
 @dataclass(frozen=True)
 class ReplayOptions:
@@ -43,9 +45,7 @@ class ReplayOptions:
 
     def __post_init__(self) -> None:
         for name in ("fps", "slow_motion"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and np.isfinite(value) and value > 0):
-                raise ValueError(f"replay {name} must be a positive number, got {value!r}")
+            validation.positive(getattr(self, name), f"replay {name}")
         for name in ("contact_window", "lead", "max_approach", "follow_through"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and np.isfinite(value) and value >= 0):

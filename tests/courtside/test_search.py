@@ -77,7 +77,7 @@ def test_a_document_round_trips_and_bad_ones_are_refused() -> None:
     again = SearchDistribution.from_document(search.to_document(), n_weights=6)
     assert np.array_equal(again.mean, search.mean) and np.array_equal(again.cov, search.cov)
     bad = search.to_document() | {"step": float("inf")}
-    with pytest.raises(ValueError, match="search step must be finite"):
+    with pytest.raises(ValueError, match="search step must be a finite number, got inf"):
         SearchDistribution.from_document(bad, n_weights=6)
     with pytest.raises(ValueError, match="positive definite"):
         SearchDistribution.from_document(search.to_document() | {"cov": (-np.eye(6)).tolist()}, n_weights=6)

@@ -225,8 +225,8 @@ def test_an_arm_outside_its_limits_or_a_chair_that_does_not_get_home_is_refused_
     ("overrides", "message"),
     [
         ({"geometry_x": 0.6}, r"^the controller's hit plane must be the lab geometry's hit plane$"),
-        ({"ball_timeout": 0.0}, r"^ball timeout must be positive, got 0\.0$"),
-        ({"max_duration": float("inf")}, r"^max duration must be positive, got inf$"),
+        ({"ball_timeout": 0.0}, r"^ball timeout must be a positive number, got 0\.0$"),
+        ({"max_duration": float("inf")}, r"^max duration must be a positive number, got inf$"),
         ({"chair_home": 2.0}, r"^chair home 2\.0 m is outside the rail \[-1\.5, 1\.5\] m$"),
     ],
 )
