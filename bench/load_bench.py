@@ -49,9 +49,9 @@ from server.audit import CLI  # noqa: E402
 from server.blobs import BlobStore  # noqa: E402
 from server.db import Database, upgrade  # noqa: E402
 from server.ingest import ingest_upload  # noqa: E402
+from tests.factories import shared_primitive  # noqa: E402
 from tests.hardening.integrity import integrity_problems  # noqa: E402
 from tests.hardening.processes import ServerProcess  # noqa: E402
-from tests.server.conftest import shared_primitive  # noqa: E402
 from tests.server.factories import model, write_stroke  # noqa: E402
 
 SECRET = "load-benchmark-secret-key-0123456789abcdef"

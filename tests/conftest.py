@@ -2,6 +2,9 @@
 
 Locally a test that needs PostgreSQL or Chromium skips with the reason when the service is missing. With
 ``COURTSIDE_CI=1`` (set by ``.ci/run``) the same absence is a failure: CI never passes by skipping them.
+
+The factories of users, robots and published versions, and the ``rng`` fixture, are the plugin
+:mod:`tests.factories`, registered here (the only conftest where pytest takes ``pytest_plugins``).
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import uuid
 from collections.abc import Iterator
 
 import pytest
+
+pytest_plugins = ["tests.factories"]
 
 IN_CI = os.environ.get("COURTSIDE_CI") == "1"
 DEFAULT_POSTGRES_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"

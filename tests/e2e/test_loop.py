@@ -42,7 +42,7 @@ from tests.e2e.harness import (
     wait_for,
     wait_ready,
 )
-from tests.server.factories import Team, make_team
+from tests.factories import Team, make_team
 
 pytestmark = pytest.mark.slow
 

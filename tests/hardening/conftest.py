@@ -2,9 +2,10 @@
 
 - ``prepared_sqlite`` / ``prepared_postgres``: a migrated database of its own for one test, holding a :class:`Crew`
   (robot ``wam1`` and a second robot ``wam2``, an admin, an operator, evaluators, each with a bearer token) and a
-  published base version of ``wam1``. Both are copies of a template made once per session (migrating and hashing
-  the passwords with argon2 take seconds; a copy takes milliseconds). The PostgreSQL one uses the suite's
-  ``postgres_admin_url`` (skipped locally, a failure in CI, when the server is unreachable).
+  published base version of ``wam1``, made with :mod:`tests.factories`. Both are copies of a template made once
+  per session (migrating and hashing the passwords with argon2 take seconds; a copy takes milliseconds). The
+  PostgreSQL one uses the suite's ``postgres_admin_url`` (skipped locally, a failure in CI, when the server is
+  unreachable).
 - Budgets: ``COURTSIDE_FUZZ_BUDGET=large`` (``make fuzz``) runs the variants marked ``fuzz`` with many more examples;
   the normal run keeps to a small budget and skips them.
 """
@@ -14,31 +15,25 @@ from __future__ import annotations
 import os
 import shutil
 import uuid
-import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-import numpy as np
 import pytest
 import sqlalchemy as sa
 
-from server import accounts, versions
-from server.audit import CLI
 from server.db import Database, upgrade
 from server.settings import Settings
+from tests.factories import Team, create_robot, make_team, publish_base
 from tests.hardening.processes import PrivatePostgres, postgres_bin_dir
-from tests.server.conftest import shared_primitive
-from tests.server.factories import Team, make_team, model
 
 T = TypeVar("T")
 
 SECRET = "hardening-test-secret-key-0123456789abcdef"
-PASSWORD = "password123"
-"""The password of every user of the crew (:func:`tests.server.factories.make_team`)."""
 N_EVALUATORS = 4
+"""The crew's evaluators; every user of the crew has the password :data:`tests.factories.PASSWORD`."""
 
 FUZZ_BUDGET = os.environ.get("COURTSIDE_FUZZ_BUDGET", "small")
 LARGE_BUDGET = FUZZ_BUDGET == "large"
@@ -82,12 +77,8 @@ PRINCIPALS = ("anonymous", "robot", "other_robot", "evaluator", "operator", "adm
 def make_crew(database: Database, *, n_evaluators: int = N_EVALUATORS) -> Crew:
     team = make_team(database, SECRET, n_evaluators=n_evaluators)
     with database.transaction() as session:
-        other = accounts.create_robot(session, name="wam2", actor=CLI)
-        other_token = accounts.issue_robot_token(session, SECRET, other, name="robot", actor=CLI).secret
-        other_id = other.id
-    usernames = {"admin": "wam1-admin", "operator": "wam1-operator"}
-    usernames.update({f"evaluator{i}": f"wam1-evaluator{i}" for i in range(n_evaluators)})
-    usernames["evaluator"] = usernames["evaluator0"]
+        other_id, other_token = create_robot(session, SECRET, "wam2")
+    usernames = {**team.usernames, "evaluator": team.usernames["evaluator0"]}
     return Crew(team, other_id, other_token, usernames)
 
 
@@ -158,18 +149,7 @@ def prepare(url: str) -> tuple[Crew, int, str]:
     database = Database(url)
     try:
         crew = make_crew(database)
-        primitive = shared_primitive()
-        with database.transaction() as session:
-            version = versions.create_version(
-                session,
-                robot_id=crew.robot_id,
-                primitive=primitive,
-                source="import",
-                safety=versions.safety_report(primitive, model()),
-                actor=CLI,
-            )
-            versions.publish(session, version.id, actor=CLI, require_approval=False)
-            version_id, checksum = version.id, version.checksum
+        version_id, checksum = publish_base(database, crew.robot_id)
         if database.is_sqlite:
             with database.engine.connect() as connection:
                 connection.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
@@ -263,12 +243,6 @@ def prepared_sqlite(tmp_path: Path, hardening_templates: Templates) -> Iterator[
 def prepared_postgres(tmp_path: Path, hardening_templates: Templates, postgres_admin_url: str) -> Iterator[Prepared]:
     with copied_postgres(hardening_templates, postgres_admin_url, tmp_path) as prepared:
         yield prepared
-
-
-@pytest.fixture
-def rng(request: pytest.FixtureRequest) -> np.random.Generator:
-    """A generator seeded from the test's name, so every test is reproducible on its own."""
-    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))
 
 
 ENGINES = ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)]

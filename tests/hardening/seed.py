@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 
 from courtside.schemas import RefineRequest
-from server import accounts, feedback, versions
+from server import feedback, versions
 from server.audit import CLI
 from server.blobs import BlobStore
 from server.ingest import ingest_upload
 from server.refine import request_refinement
+from tests.factories import create_user, shared_primitive
 from tests.hardening.conftest import SECRET, Prepared
-from tests.server.conftest import shared_primitive
 from tests.server.factories import model
 from tests.webui.recordings import write_stroke_bag
 
@@ -82,8 +82,7 @@ def seed(prepared: Prepared, directory: Path, rng: np.random.Generator, *, n_str
         job = request_refinement(
             session, RefineRequest(base_version_id=prepared.base_version_id), actor=CLI, settings=settings
         )
-        victim = accounts.create_user(session, username="victim", password="password123", role="evaluator", actor=CLI)
-        token = accounts.issue_user_token(session, SECRET, victim, name="victim", actor=CLI)
+        victim, token = create_user(session, SECRET, "victim", "evaluator", token_name="victim")
         seeded = Seeded(
             stroke_ids=[stroke for _, stroke in ids],
             recording_ids=[recording for recording, _ in ids],

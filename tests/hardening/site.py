@@ -19,7 +19,8 @@ from server import accounts
 from server.app import create_app
 from server.audit import Actor
 from server.web.session import SESSION_COOKIE, SESSION_TOKEN_NAME, csrf_token_for
-from tests.hardening.conftest import PASSWORD, SECRET, Prepared
+from tests.factories import PASSWORD
+from tests.hardening.conftest import SECRET, Prepared
 from tests.server.conftest import LiveServer
 
 LOGIN_TOKEN = re.compile(r'name="login_token" value="([^"]+)"')

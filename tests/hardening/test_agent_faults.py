@@ -33,15 +33,13 @@ from robot_agent.cli import simulated_agent
 from robot_agent.client import RobotClient
 from robot_agent.spool import Spool
 from robot_agent.uploader import Delivery, Uploader
-from server import versions
-from server.audit import CLI
 from server.db import utcnow
 from server.models import PrimitiveVersion, Robot
 from tests.e2e.harness import faster
+from tests.factories import publish_base, shared_primitive
 from tests.hardening.conftest import Prepared
 from tests.hardening.integrity import integrity_problems
 from tests.hardening.processes import ServerProcess, wait_for
-from tests.server.conftest import shared_primitive
 from tests.server.factories import model, synthetic_stroke
 
 
@@ -288,17 +286,7 @@ def test_the_robot_refuses_parameters_failing_its_gate_or_checksum_whatever_the_
         # A checksum that a reply failed to verify stays refused (in this run of the agent), so the honest version
         # is another primitive than those the server lied about.
         honest_primitive = faster(base, 1.02)
-        with prepared.database.transaction() as session:
-            honest = versions.create_version(
-                session,
-                robot_id=prepared.crew.robot_id,
-                primitive=honest_primitive,
-                source="import",
-                safety=versions.safety_report(honest_primitive, model()),
-                actor=CLI,
-            )
-            versions.publish(session, honest.id, actor=CLI, require_approval=False)
-            honest_id = honest.id
+        honest_id, _ = publish_base(prepared.database, prepared.crew.robot_id, honest_primitive)
         agent.pull(0.0)
         assert agent.current.version_id == honest_id
     finally:

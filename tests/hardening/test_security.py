@@ -32,7 +32,8 @@ from server.models import ApiToken
 from server.refine import request_refinement
 from server.replay.service import REPLAY
 from server.web.limits import MAX_FAILURES
-from tests.hardening.conftest import PASSWORD, PRINCIPALS, SECRET, Prepared
+from tests.factories import PASSWORD
+from tests.hardening.conftest import PRINCIPALS, SECRET, Prepared
 from tests.hardening.integrity import census
 from tests.hardening.roles import ACCESS, SAFE_METHODS, served_routes
 from tests.hardening.seed import Seeded, seed

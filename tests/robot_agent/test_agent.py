@@ -44,8 +44,9 @@ from tests.e2e.harness import (
     settings_for,
     wait_for,
 )
+from tests.factories import Team, make_team
 from tests.robot_agent.hardware import BallMachine, DrivenChair, FollowingArm, ManualClock, lab_geometry
-from tests.server.factories import Team, make_team, write_stroke
+from tests.server.factories import write_stroke
 
 
 def _wide_urdf() -> str:

@@ -25,7 +25,8 @@ from server.db import Database
 from server.models import Recording as RecordingRow
 from server.models import Stroke
 from tests.e2e.harness import LiveApp, faster, free_port, lab_primitive, migrated, publish, settings_for
-from tests.server.factories import Team, make_team, synthetic_stroke
+from tests.factories import Team, make_team
+from tests.server.factories import synthetic_stroke
 
 
 @dataclass

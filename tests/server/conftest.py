@@ -13,7 +13,6 @@ import shutil
 import threading
 import time
 import uuid
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,13 +25,12 @@ import sqlalchemy as sa
 import uvicorn
 
 from courtside.primitive import StrokePrimitive
-from server import versions
 from server.app import create_app
-from server.audit import CLI
 from server.blobs import BlobStore
 from server.db import Database, upgrade
 from server.settings import Settings
-from tests.server.factories import Team, base_primitive, make_team, model, write_stroke
+from tests.factories import Team, make_team, publish_base
+from tests.server.factories import write_stroke
 
 SECRET = "test-secret-key-that-is-long-enough-0123456789"
 DATA_TABLES = (
@@ -193,17 +191,6 @@ def bag_pool(tmp_path_factory: pytest.TempPathFactory) -> BagPool:
     return BagPool(tmp_path_factory.mktemp("bags"))
 
 
-_PRIMITIVE: StrokePrimitive | None = None
-
-
-def shared_primitive() -> StrokePrimitive:
-    """One fitted base primitive for the whole session (fitting is deterministic but takes a moment)."""
-    global _PRIMITIVE
-    if _PRIMITIVE is None:
-        _PRIMITIVE = base_primitive(np.random.default_rng(12345))
-    return _PRIMITIVE
-
-
 @dataclass
 class Stack:
     """A migrated database with a team, served live; clients for each role."""
@@ -249,18 +236,7 @@ class Stack:
 
     def publish_base(self, primitive: StrokePrimitive | None = None) -> tuple[int, str]:
         """Store and publish a base version for the team's robot; returns (version id, checksum)."""
-        primitive = primitive or shared_primitive()
-        with self.database.transaction() as session:
-            version = versions.create_version(
-                session,
-                robot_id=self.team.robot_id,
-                primitive=primitive,
-                source="import",
-                safety=versions.safety_report(primitive, model()),
-                actor=CLI,
-            )
-            versions.publish(session, version.id, actor=CLI, require_approval=False)
-            return version.id, version.checksum
+        return publish_base(self.database, self.team.robot_id, primitive)
 
     def bag(self, **kwargs: Any) -> Path:
         """A distinct recording for this test (with ``kwargs`` as for :func:`synthetic_stroke`)."""
@@ -333,9 +309,3 @@ def api(stack: Stack) -> Stack:
     """The module's stack with empty data tables."""
     stack.reset()
     return stack
-
-
-@pytest.fixture
-def rng(request: pytest.FixtureRequest) -> np.random.Generator:
-    """A generator seeded from the test's name, so every test is reproducible on its own."""
-    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))

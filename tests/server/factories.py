@@ -1,9 +1,10 @@
-"""Test data for the server: real recordings (written with ``courtside.bags``), primitives, users and robots.
+"""Test data for the server: real recordings (written with ``courtside.bags``) and fitted primitives.
 
 A synthetic stroke is a minimum-jerk swing of the 7 arm joints through :data:`NOMINAL_HIT_CONFIGURATION`, sampled
 at 250 Hz between two rests, with the chair standing at ``r``. The hit plane is vertical through the racket
 centre at the hit sample, facing along the racket's horizontal velocity, so segmentation finds exactly one
-crossing. Variation comes from an explicit ``rng``.
+crossing. Variation comes from an explicit ``rng``. Users, robots and published versions come from
+:mod:`tests.factories`.
 """
 
 from __future__ import annotations
@@ -31,9 +32,6 @@ from courtside.frames import JOINT_NAMES, Plane
 from courtside.kinematics import NOMINAL_HIT_CONFIGURATION, RobotModel
 from courtside.primitive import StrokePrimitive
 from courtside.refinement import Demonstration, fit_primitive
-from server import accounts
-from server.audit import CLI
-from server.db import Database
 
 RATE = 250.0
 SWING = np.array([0.42, 0.245, 0.175, -0.315, 0.105, 0.21, 0.175])
@@ -156,47 +154,3 @@ def base_primitive(rng: np.random.Generator, *, n_demos: int = 8, n_basis: int =
         demos.append(Demonstration(times, arm + rng.normal(0, 1e-3, arm.shape), float(rng.uniform(0.45, 0.6))))
     primitive, _ = fit_primitive(demos, n_basis=n_basis, max_iter=30)
     return primitive
-
-
-@dataclass(frozen=True)
-class Team:
-    """A populated server: one robot and a user of every role, with their bearer tokens."""
-
-    robot_id: int
-    robot_token: str
-    admin_id: int
-    admin_token: str
-    operator_id: int
-    operator_token: str
-    evaluator_ids: tuple[int, ...]
-    evaluator_tokens: tuple[str, ...]
-
-    @staticmethod
-    def header(token: str) -> dict[str, str]:
-        return {"Authorization": f"Bearer {token}"}
-
-
-def make_team(database: Database, secret_key: str, *, robot: str = "wam1", n_evaluators: int = 2) -> Team:
-    """Create a robot, an admin, an operator and evaluators, each with a token."""
-    with database.transaction() as session:
-        bot = accounts.create_robot(session, name=robot, actor=CLI)
-        robot_token = accounts.issue_robot_token(session, secret_key, bot, name="robot", actor=CLI).secret
-        tokens: dict[str, tuple[int, str]] = {}
-        for name, role in [("admin", "admin"), ("operator", "operator")] + [
-            (f"evaluator{i}", "evaluator") for i in range(n_evaluators)
-        ]:
-            user = accounts.create_user(
-                session, username=f"{robot}-{name}", password="password123", role=role, actor=CLI
-            )
-            tokens[name] = (user.id, accounts.issue_user_token(session, secret_key, user, name="t", actor=CLI).secret)
-        evaluators = [tokens[f"evaluator{i}"] for i in range(n_evaluators)]
-        return Team(
-            robot_id=bot.id,
-            robot_token=robot_token,
-            admin_id=tokens["admin"][0],
-            admin_token=tokens["admin"][1],
-            operator_id=tokens["operator"][0],
-            operator_token=tokens["operator"][1],
-            evaluator_ids=tuple(i for i, _ in evaluators),
-            evaluator_tokens=tuple(t for _, t in evaluators),
-        )

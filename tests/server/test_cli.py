@@ -21,7 +21,8 @@ from server.auth import principal_for_token
 from server.cli import main
 from server.db import Database
 from server.models import PrimitiveVersion
-from tests.server.conftest import SECRET, shared_primitive
+from tests.factories import shared_primitive
+from tests.server.conftest import SECRET
 from tests.server.factories import write_stroke
 
 

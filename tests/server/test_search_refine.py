@@ -11,7 +11,8 @@ from courtside.primitive import StrokePrimitive
 from courtside.refinement import start_search
 from server.jobs import Worker, enqueue
 from server.refine import DEFAULT_METHOD, method_of
-from tests.server.conftest import Stack, shared_primitive
+from tests.factories import shared_primitive
+from tests.server.conftest import Stack
 
 # The face-pitch offsets of the strokes of the first round, and their scores: the more closed the face (negative
 # pitch), the better the return.

@@ -9,7 +9,8 @@ from courtside.rubric import StrokeProfile, krippendorff_alpha, performance_by_s
 from server import versions
 from server.api.stats import BOOTSTRAP_SEED
 from server.audit import CLI
-from tests.server.conftest import Stack, shared_primitive
+from tests.factories import shared_primitive
+from tests.server.conftest import Stack
 
 
 def _score(api: Stack, stroke_id: int, score: float, evaluator: int = 0) -> None:

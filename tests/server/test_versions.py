@@ -11,7 +11,8 @@ import pytest
 from courtside.primitive import StrokePrimitive
 from server import versions
 from server.audit import CLI
-from tests.server.conftest import Stack, shared_primitive
+from tests.factories import shared_primitive
+from tests.server.conftest import Stack
 from tests.server.factories import base_primitive, model
 
 

@@ -1,8 +1,9 @@
 """Fixtures of the web UI's tests: a populated database, the app in process, a real server process, a browser.
 
 - ``populated``: a migrated SQLite database in a temporary directory with a team (robot ``wam1``, an admin, an
-  operator, two evaluators; :func:`tests.server.factories.make_team`), a published base version and strokes
-  ingested from real bags (:mod:`tests.webui.recordings`), for the in-process tests (``client``).
+  operator, two evaluators; :func:`tests.factories.make_team`), a published base version
+  (:func:`tests.factories.publish_base`) and strokes ingested from real bags (:mod:`tests.webui.recordings`),
+  for the in-process tests (``client``).
 - ``site``: the same, served by ``courtside-server serve`` in its own process (uvicorn on a free port, embedded
   worker) — one per test module.
 - ``browser``: Debian's chromium driven by Playwright, one per session; ``page`` opens a 1280×720 tab on it and
@@ -18,7 +19,6 @@ import subprocess
 import sys
 import time
 import warnings
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,20 +30,19 @@ import pytest
 import sqlalchemy as sa
 
 from courtside.primitive import StrokePrimitive
-from server import versions
-from server.audit import CLI
 from server.blobs import BlobStore
 from server.db import Database, upgrade
 from server.ingest import ingest_upload
 from server.settings import Settings
-from tests.server.factories import Team, base_primitive, make_team, model
+from tests.factories import PASSWORD, Team, make_team, publish_base, shared_primitive, team_usernames
 from tests.webui.recordings import write_stroke_bag
 
 SECRET = "web-ui-test-secret-key-0123456789abcdef"
-PASSWORD = "password123"
-ADMIN, OPERATOR = "wam1-admin", "wam1-operator"
-EVALUATOR, SECOND_EVALUATOR = "wam1-evaluator0", "wam1-evaluator1"
-"""The users :func:`tests.server.factories.make_team` creates (all with :data:`PASSWORD`)."""
+PRIMITIVE_SEED = 2718
+USERNAMES = team_usernames(n_evaluators=2)
+ADMIN, OPERATOR = USERNAMES["admin"], USERNAMES["operator"]
+EVALUATOR, SECOND_EVALUATOR = USERNAMES["evaluator0"], USERNAMES["evaluator1"]
+"""The users :func:`tests.factories.make_team` creates (all with :data:`tests.factories.PASSWORD`)."""
 SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
 CHROMIUM_ARGS = [
     "--headless=new",
@@ -69,15 +68,10 @@ PAUSE_REPLAYS = """() => document.querySelectorAll("iframe.replay-frame").forEac
 })"""
 """What the scoring page's ``p`` key does, for every replay of a page (viser's player toggles on Space)."""
 
-_PRIMITIVE: StrokePrimitive | None = None
-
 
 def primitive() -> StrokePrimitive:
-    """One fitted base primitive for the session."""
-    global _PRIMITIVE
-    if _PRIMITIVE is None:
-        _PRIMITIVE = base_primitive(np.random.default_rng(2718))
-    return _PRIMITIVE
+    """The web UI's base primitive, fitted once for the session (:func:`tests.factories.shared_primitive`)."""
+    return shared_primitive(PRIMITIVE_SEED)
 
 
 @dataclass
@@ -136,18 +130,7 @@ def populate(tmp: Path, *, n_strokes: int, seed: int, database_url: str | None =
     upgrade(url)
     database = Database(url)
     team = make_team(database, SECRET, n_evaluators=2)
-    base = primitive()
-    with database.transaction() as session:
-        version = versions.create_version(
-            session,
-            robot_id=team.robot_id,
-            primitive=base,
-            source="fit",
-            safety=versions.safety_report(base, model()),
-            actor=CLI,
-        )
-        versions.publish(session, version.id, actor=CLI, require_approval=False)
-        version_id, checksum = version.id, version.checksum
+    version_id, checksum = publish_base(database, team.robot_id, primitive(), source="fit")
     populated = Populated(tmp, url, database, team, version_id, checksum)
     rng = np.random.default_rng(seed)
     for _ in range(n_strokes):
@@ -162,11 +145,6 @@ def populated(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Populated]:
         yield result
     finally:
         result.database.dispose()
-
-
-@pytest.fixture
-def rng(request: pytest.FixtureRequest) -> np.random.Generator:
-    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))
 
 
 # --- a real server process ---------------------------------------------------------------------------------------
