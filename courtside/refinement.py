@@ -411,6 +411,8 @@ def refine_search(
     beta: float = 1.0,
     kl_bound: float = 1.0,
     mean_rate: float = 1.0,
+    adapt_step: bool = True,
+    adapt_cov: bool = True,
     lower: ArrayLike,
     upper: ArrayLike,
     velocity_limits: ArrayLike,
@@ -432,7 +434,7 @@ def refine_search(
         Their rewards (mean rubric score per stroke).
     behaviour_log_density : array, shape (n,)
         log q(θ) under the search distribution of the version each stroke was played with.
-    weighting, beta, kl_bound, mean_rate
+    weighting, beta, kl_bound, mean_rate, adapt_step, adapt_cov
         See :func:`courtside.search.update_search`.
     lower, upper, velocity_limits, acceleration_limits, n_sigma, min_feasible, condition_cov, targets
         The gate, as for :func:`refine_primitive`, applied to the candidate at its played timing; with
@@ -452,6 +454,8 @@ def refine_search(
         beta=beta,
         kl_bound=kl_bound,
         mean_rate=mean_rate,
+        adapt_step=adapt_step,
+        adapt_cov=adapt_cov,
     )
     search = update.distribution
     promp = current.promp

@@ -243,9 +243,9 @@ class PrimitiveVersionOut(PrimitiveVersionSummary):
     fit: dict[str, Any] | None = Field(
         description=(
             "What made the version: its method ('weighted-em': beta, n_eff, prior, source, log_likelihoods, "
-            "n_iterations, converged; 'search': weighting, beta, kl_bound, mean_rate, reuse, the strokes used and "
-            "ignored, importance ratios, mu_eff, and the new distribution's step, mean, std and aim). A fit without "
-            "a method is weighted-em."
+            "n_iterations, converged; 'search': weighting, beta, kl_bound, mean_rate, adapt_step, reuse, the strokes "
+            "used and ignored, importance ratios, mu_eff, and the new distribution's step, mean, std and aim). A fit "
+            "without a method is weighted-em."
         )
     )
     safety: dict[str, Any] = Field(description="The safety gate's report (SafetyReport.to_dict()).")
@@ -410,7 +410,8 @@ class RefineRequest(_Request):
     ``method`` chooses what the job does: ``weighted-em`` (the paper's Algorithm 1: importance weights and a
     weighted EM from the base parameters; ``beta``, ``n_eff``, ``prior``, ``source``, ``max_iter``, ``tol``) or
     ``search`` (one update of the base version's search distribution over the aim parameters and a weight-space
-    subspace from its strokes' recorded samples; ``weighting``, ``beta``, ``kl_bound``, ``mean_rate``, ``reuse``).
+    subspace from its strokes' recorded samples; ``weighting``, ``beta``, ``kl_bound``, ``mean_rate``, ``adapt_step``,
+    ``reuse``).
     Settings of the other method are stored with the job and ignored. Omitted, the server's default method runs.
     """
 
@@ -424,10 +425,11 @@ class RefineRequest(_Request):
         ),
     )
     weighting: Literal["rank", "reps", "softmax"] = Field(
-        default="rank",
+        default="softmax",
         description=(
-            "search: how scored strokes are weighted: 'rank' (CMA-ES log-rank weights on the better half), 'reps' "
-            "(softmax at the temperature that keeps the weights' KL divergence at kl_bound) or 'softmax' (exp(β r))."
+            "search: how scored strokes are weighted: 'softmax' (exp(β r), the default), 'rank' (CMA-ES log-rank "
+            "weights on the better half) or 'reps' (softmax at the temperature that keeps the weights' KL "
+            "divergence at kl_bound)."
         ),
     )
     kl_bound: float = Field(
@@ -440,8 +442,15 @@ class RefineRequest(_Request):
         allow_inf_nan=False,
         description="search: the fraction of the way the mean moves to the weighted recombination, in (0, 1].",
     )
+    adapt_step: bool = Field(
+        default=False,
+        description=(
+            "search: whether the step size σ adapts (cumulative step-size adaptation, CMA-ES's CSA); off, σ stays "
+            "and only the mean and the covariance move."
+        ),
+    )
     reuse: int = Field(
-        default=3,
+        default=1,
         ge=1,
         le=10,
         description=(

@@ -24,7 +24,7 @@ dataset (stroke ids, rewards, weights), fit (the method, its settings and what i
 kept with it, and it is published when ``auto_publish`` is on and the gate passed. A job that fails stores
 nothing and says why in its error. The version's ``job_id`` is unique, so a job that is rerun after its worker
 died still produces at most one version. A job payload without ``method`` (queued before methods existed) runs
-as ``weighted-em``.
+as ``weighted-em``; a search payload without ``adapt_step`` (queued before it could be turned off) adapts σ.
 """
 
 from __future__ import annotations
@@ -260,6 +260,7 @@ def _search_settings(request: RefineRequest) -> dict[str, Any]:
         "beta": request.beta,
         "kl_bound": request.kl_bound,
         "mean_rate": request.mean_rate,
+        "adapt_step": request.adapt_step,
         "reuse": request.reuse,
         "n_sigma": request.n_sigma,
     }
@@ -449,6 +450,7 @@ def _run_search(context: JobContext, request: RefineRequest) -> RefineOutcome:
         beta=request.beta,
         kl_bound=request.kl_bound,
         mean_rate=request.mean_rate,
+        adapt_step=request.adapt_step,
         lower=lower,
         upper=upper,
         velocity_limits=velocity,
@@ -490,6 +492,7 @@ def run_refinement(context: JobContext) -> RefineOutcome:
     """Load the data, refine with the job's method, gate (no transaction is held while it computes)."""
     payload = dict(context.payload)
     payload.setdefault("method", LEGACY_METHOD)  # queued before there were methods
+    payload.setdefault("adapt_step", True)  # a search queued before σ's adaptation could be turned off adapted it
     request = _resolved(RefineRequest.model_validate(payload))
     if request.method == METHOD_SEARCH:
         return _run_search(context, request)

@@ -26,10 +26,11 @@ def test_the_refinement_form_offers_the_method_and_its_settings(users: Browserle
     client = users.signed_in(OPERATOR)
     page = client.get("/operator/refine").text
     assert re.findall(r'<input type="radio" name="method" value="([^"]+)"', page) == ["search", "weighted-em"]
-    assert _checked(page, "method") == [DEFAULT_METHOD] and _checked(page, "weighting") == ["rank"]
+    assert _checked(page, "method") == [DEFAULT_METHOD] and _checked(page, "weighting") == ["softmax"]
     assert re.findall(r'<input type="radio" name="weighting" value="([^"]+)"', page) == ["rank", "reps", "softmax"]
-    for field, value in (("kl_bound", "1"), ("mean_rate", "1"), ("reuse", "3")):
+    for field, value in (("kl_bound", "1"), ("mean_rate", "1"), ("reuse", "1")):
         assert re.search(rf'name="{field}" [^>]*value="{value}"', page), field
+    assert re.search(r'<input id="adapt-step" name="adapt_step" type="checkbox" value="on" aria', page)  # unchecked
     assert 'id="method-search-help"' in page and "reward-weighted regression on the mean" in page
     assert 'id="kl-bound-help"' in page and 'id="reuse-help"' in page
 
@@ -50,18 +51,22 @@ def test_the_refinement_form_offers_the_method_and_its_settings(users: Browserle
     assert populated.scalar("SELECT count(*) FROM jobs") == jobs_before
 
     # The base has no search distribution: the search job starts one, whatever the strokes.
-    queued = client.post("/operator/refine", data={**form, "weighting": "reps", "kl_bound": "0.5", "reuse": "2"})
+    queued = client.post(
+        "/operator/refine", data={**form, "weighting": "reps", "kl_bound": "0.5", "reuse": "2", "adapt_step": "on"}
+    )
     assert queued.status_code == 303
     job_id = int(queued.headers["location"].rsplit("/", 1)[1])
     payload = json.loads(populated.scalar("SELECT payload FROM jobs WHERE id = :i", i=job_id))
-    assert (payload["method"], payload["weighting"], payload["kl_bound"], payload["reuse"]) == (
+    assert (payload["method"], payload["weighting"], payload["kl_bound"], payload["reuse"], payload["adapt_step"]) == (
         "search",
         "reps",
         0.5,
         2,
+        True,
     )
     job_page = client.get(f"/operator/jobs/{job_id}").text
     assert "<dt>Method</dt><dd>search</dd>" in job_page and "KL bound ε = 0.5" in job_page
+    assert "<dt>Step size adapts</dt><dd>yes</dd>" in job_page
     worker = Worker(populated.database, populated.settings(), kinds={"refine": load_job_kinds()["refine"]})
     assert worker.run_once() is True
     finished = client.get(f"/operator/jobs/{job_id}?fragment=1").text
