@@ -149,6 +149,11 @@ class Variant:
     mean_rate: float = 1.0
     speed_scale: float | None = None
     """Search: the initial standard deviation of the swing speed (``courtside.search.DEFAULT_AIM_SCALES`` if None)."""
+    weight_scale: float = 0.5
+    """Search: the initial standard deviation of each weight-space coordinate (0.5 in the first search, run 3;
+    ``courtside.search.DEFAULT_WEIGHT_SCALE`` is the server's)."""
+    adapt_step: bool = True
+    """Search: whether σ adapts (CSA) or stays at 1."""
 
 
 VARIANTS = {
@@ -171,6 +176,31 @@ VARIANTS = {
     "search-rank-wide-1": Variant(
         "search-rank-wide-1", 1.0, origin="ours", gate="aim", method="search", speed_scale=0.1, reuse=1
     ),
+    "search-w1": Variant("search-w1", 1.0, origin="ours", gate="aim", method="search", weight_scale=1.0),
+    "search-w1-fixed": Variant(
+        "search-w1-fixed", 1.0, origin="ours", gate="aim", method="search", weight_scale=1.0, adapt_step=False
+    ),
+    "search-w1-fixed-1": Variant(
+        "search-w1-fixed-1",
+        1.0,
+        origin="ours",
+        gate="aim",
+        method="search",
+        weight_scale=1.0,
+        adapt_step=False,
+        reuse=1,
+    ),
+    "search-w1-softmax": Variant(
+        "search-w1-softmax",
+        1.0,
+        origin="ours",
+        gate="aim",
+        method="search",
+        weighting="softmax",
+        weight_scale=1.0,
+        adapt_step=False,
+        reuse=1,
+    ),
     "search-rank-half": Variant(
         "search-rank-half", 1.0, origin="ours", gate="aim", method="search", weighting="rank", mean_rate=0.5
     ),
@@ -178,12 +208,12 @@ VARIANTS = {
 """``ours-weights`` is what the server's refinement job does by default (β = 1, N_eff = N, prior ``hold``, strokes
 from their recorded exploration, the aiming gate); ``ours-measured`` the same from the measured strokes."""
 MAIN = "b1"
-DEFAULT_VARIANT = "search-rank"
+DEFAULT_VARIANT = "search-w1-softmax"
 """The server's default method, measured as this variant."""
 REPORT_VARIANTS = (DEFAULT_VARIANT, "table2", "ours-weights", f"{DEFAULT_VARIANT}@c0.3")
 """What a run without ``--variants`` measures (docs/experiment.md, run 3): the default, the paper's own protocol,
 the previous default (reward-weighted regression on the mean), and the default scored at confusion 0.3."""
-REPORT_CEILING_BALLS = 300
+REPORT_CEILING_BALLS = 1000
 
 
 @dataclass(frozen=True)
@@ -605,7 +635,9 @@ def run_search(
     if name not in plan.full_curve and budget is None:
         checkpoints = checkpoints[-1:]
     current = start_search(
-        primitive, aim_scales=None if variant.speed_scale is None else {"speed": variant.speed_scale}
+        primitive,
+        aim_scales=None if variant.speed_scale is None else {"speed": variant.speed_scale},
+        weight_scale=variant.weight_scale,
     )
     history: list[list[dict[str, Any]]] = []
     reached: list[Demonstration] = []
@@ -640,6 +672,7 @@ def run_search(
                 beta=variant.beta,
                 kl_bound=variant.kl_bound,
                 mean_rate=variant.mean_rate,
+                adapt_step=variant.adapt_step,
                 acceleration_limits=model.limits(ARM_JOINT_NAMES).acceleration,
                 targets=hit_configurations(reached[-MAX_CONDITIONING_TARGETS:]),
                 **limits,
