@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from datetime import timedelta
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from pydantic import ValidationError
 
@@ -77,6 +77,24 @@ def _database(settings: Settings) -> Database:
 # --- serve, worker, migrate --------------------------------------------------------------------------------------
 
 
+def serve_options(settings: Settings, *, host: str, port: int) -> dict[str, Any]:
+    """The keyword arguments of ``uvicorn.run`` for ``serve``.
+
+    uvicorn would believe ``X-Forwarded-For`` from 127.0.0.1 (or ``FORWARDED_ALLOW_IPS``) unless told otherwise,
+    so that any local proxy could choose the client address the login lockout counts by. Forwarded headers are
+    believed only from the proxies in ``settings.trusted_proxies``, and not at all when it is empty.
+    """
+    proxies = settings.trusted_proxy_list
+    return {
+        "host": host,
+        "port": port,
+        "log_config": None,
+        "access_log": False,
+        "proxy_headers": bool(proxies),
+        "forwarded_allow_ips": proxies,
+    }
+
+
 def cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
     import uvicorn
 
@@ -94,7 +112,7 @@ def cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
     worker = "with an embedded worker" if settings.embedded_worker else "without a worker"
     _print(f"courtside-server {__version__} on http://{args.host}:{args.port} ({worker}); Ctrl-C stops it")
     try:
-        uvicorn.run(app, host=args.host, port=args.port, log_config=None, access_log=False)
+        uvicorn.run(app, **serve_options(settings, host=args.host, port=args.port))
     finally:
         database.dispose()
     return EXIT_OK

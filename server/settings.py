@@ -6,6 +6,7 @@ process with a message that names the variable, instead of failing on the first 
 
 from __future__ import annotations
 
+import ipaddress
 from pathlib import Path
 from typing import Literal, Self
 
@@ -61,6 +62,10 @@ class Settings(BaseSettings):
         Bootstrap resamples for the intervals of the per-version table.
     stats_confidence
         Confidence level of those intervals.
+    trusted_proxies
+        Comma-separated IP addresses or networks of the reverse proxies whose ``X-Forwarded-For`` and
+        ``X-Forwarded-Proto`` headers ``courtside-server serve`` believes. Empty (the default): no forwarded header
+        is believed, and the client address (which the login lockout counts by) is the TCP peer's.
     log_level
         Level of the ``courtside`` loggers.
     log_format
@@ -86,6 +91,7 @@ class Settings(BaseSettings):
     login_token_hours: float = Field(default=12.0, gt=0)
     stats_bootstrap_samples: int = Field(default=2000, ge=100, le=100_000)
     stats_confidence: float = Field(default=0.95, gt=0, lt=1)
+    trusted_proxies: str = ""
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     log_format: Literal["json", "text"] = "json"
 
@@ -104,11 +110,23 @@ class Settings(BaseSettings):
                 )
             if len(key) < MIN_SECRET_KEY_LENGTH:
                 raise ValueError(f"COURTSIDE_SECRET_KEY must be at least {MIN_SECRET_KEY_LENGTH} characters long")
+        for proxy in self.trusted_proxy_list:
+            try:
+                ipaddress.ip_network(proxy, strict=False)
+            except ValueError:
+                raise ValueError(
+                    f"COURTSIDE_TRUSTED_PROXIES must list IP addresses or networks separated by commas, not {proxy!r}"
+                ) from None
         if self.worker_heartbeat_seconds * 2 > self.worker_lease_seconds:
             raise ValueError(
                 "COURTSIDE_WORKER_HEARTBEAT_SECONDS must be at most half of COURTSIDE_WORKER_LEASE_SECONDS"
             )
         return self
+
+    @property
+    def trusted_proxy_list(self) -> list[str]:
+        """The entries of ``trusted_proxies``, stripped, empty ones dropped."""
+        return [entry.strip() for entry in self.trusted_proxies.split(",") if entry.strip()]
 
     @property
     def is_sqlite(self) -> bool:

@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
 from datetime import timedelta
 
 import pytest
 import sqlalchemy as sa
+import uvicorn
+from fastapi.testclient import TestClient
 
 from server import accounts
 from server.audit import CLI
 from server.auth import token_digest
+from server.cli import serve_options
 from server.models import ApiToken
+from server.web.limits import LoginLimiter
 from tests.server.conftest import SECRET, Stack
 
 PUBLIC = {("post", "/api/v1/auth/tokens")}
@@ -172,3 +177,65 @@ def test_a_robot_with_an_unusable_urdf_is_refused(api: Stack) -> None:
     response = api.admin.post("/api/v1/robots", json={"name": "broken", "urdf": "<robot name='x'/>"})
     assert response.status_code == 422
     assert response.json()["detail"].startswith("the robot's URDF is not usable:")
+
+
+@pytest.fixture
+def limiter(api: Stack) -> Iterator[LoginLimiter]:
+    """A fresh login limiter for the app, the module's own put back afterwards."""
+    kept = api.app.state.login_limiter
+    api.app.state.login_limiter = fresh = LoginLimiter()
+    try:
+        yield fresh
+    finally:
+        api.app.state.login_limiter = kept
+
+
+def _served_as_by_serve(stack: Stack, trusted_proxies: str = "") -> TestClient:
+    """The stack's app wrapped as ``courtside-server serve`` has uvicorn wrap it, called from 127.0.0.1."""
+    settings = stack.settings.model_copy(update={"trusted_proxies": trusted_proxies})
+    config = uvicorn.Config(stack.app, **serve_options(settings, host="127.0.0.1", port=0))
+    config.load()
+    return TestClient(config.loaded_app, base_url="http://127.0.0.1", client=("127.0.0.1", 50000))
+
+
+def test_forwarded_headers_are_trusted_only_from_the_configured_proxies(api: Stack) -> None:
+    options = serve_options(api.settings, host="127.0.0.1", port=8000)
+    assert options["proxy_headers"] is False and options["forwarded_allow_ips"] == []
+    proxied = api.settings.model_copy(update={"trusted_proxies": "10.0.0.7, 10.1.0.0/16"})
+    options = serve_options(proxied, host="127.0.0.1", port=8000)
+    assert options["proxy_headers"] is True and options["forwarded_allow_ips"] == ["10.0.0.7", "10.1.0.0/16"]
+
+
+def test_rotating_x_forwarded_for_does_not_reset_the_lockout(api: Stack, limiter: LoginLimiter) -> None:
+    client = _served_as_by_serve(api)
+    body = {"username": "rotated-xff", "password": "wrong-password"}
+    statuses = [
+        client.post("/api/v1/auth/tokens", json=body, headers={"X-Forwarded-For": f"203.0.113.{i}"}).status_code
+        for i in range(1, 9)
+    ]
+    assert statuses == [401] * 5 + [429] * 3
+
+
+def test_failures_from_many_addresses_still_lock_the_username(api: Stack, limiter: LoginLimiter) -> None:
+    client = _served_as_by_serve(api, trusted_proxies="127.0.0.1")  # each X-Forwarded-For is a new client address
+    username = api.team.usernames["evaluator2"]
+    body = {"username": username, "password": "wrong-password"}
+
+    def attempt(address: str, json: dict[str, str] = body) -> int:
+        return client.post("/api/v1/auth/tokens", json=json, headers={"X-Forwarded-For": address}).status_code
+
+    assert [attempt(f"198.51.100.{i}") for i in range(limiter.max_failures_per_username)] == [401] * (
+        limiter.max_failures_per_username
+    )
+    locked = client.post(
+        "/api/v1/auth/tokens",
+        json={"username": username, "password": "password123"},
+        headers={"X-Forwarded-For": "192.0.2.1"},
+    )
+    assert locked.status_code == 429 and int(locked.headers["retry-after"]) > 0
+    unknown = {"username": "nobody-at-all", "password": "wrong-password"}
+    assert [attempt(f"198.51.100.{i}", unknown) for i in range(limiter.max_failures_per_username + 1)][-1] == 429
+    hidden = client.post("/api/v1/auth/tokens", json=unknown, headers={"X-Forwarded-For": "192.0.2.2"}).json()
+    assert locked.json()["detail"] == hidden["detail"].replace("nobody-at-all", username)
+    assert "from your address" not in locked.json()["detail"]
+    assert attempt("192.0.2.3", {"username": "wam1-operator", "password": "password123"}) == 201, "others sign in"

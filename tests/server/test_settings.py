@@ -63,3 +63,11 @@ def test_out_of_range_values_are_refused(field: str, value: float) -> None:
 def test_only_sqlite_and_postgresql_urls_are_accepted() -> None:
     with pytest.raises(ValidationError, match="must be a sqlite:// or postgresql"):
         Settings(secret_key=KEY, database_url="mysql://localhost/x")
+
+
+def test_trusted_proxies_default_to_none_and_must_be_addresses_or_networks(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert Settings(secret_key=KEY).trusted_proxy_list == []
+    monkeypatch.setenv("COURTSIDE_TRUSTED_PROXIES", " 10.0.0.7, fd00::/8 ,")
+    assert Settings(secret_key=KEY).trusted_proxy_list == ["10.0.0.7", "fd00::/8"]
+    with pytest.raises(ValidationError, match="COURTSIDE_TRUSTED_PROXIES must list IP addresses or networks"):
+        Settings(secret_key=KEY, trusted_proxies="10.0.0.7,*")

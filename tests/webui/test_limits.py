@@ -1,4 +1,4 @@
-"""Sign-in rate limiting per (username, address)."""
+"""Sign-in rate limiting per (username, address) and per username."""
 
 from __future__ import annotations
 
@@ -49,6 +49,26 @@ def test_a_success_forgets_the_failures_and_the_last_minute_says_so() -> None:
     assert lockout is not None and "Try again in 1 minute," in lockout.message("ann")
 
 
+def test_failures_spread_over_many_addresses_lock_the_username_everywhere() -> None:
+    clock = Clock()
+    limiter = LoginLimiter(clock=clock)
+    for i in range(19):
+        limiter.failed("ann", f"10.0.{i}.1")
+        clock.now += 30
+    assert limiter.check("ann", "10.9.9.9") is None
+    limiter.failed("Ann", "10.0.19.1")
+    limiter.succeeded("ann", "10.0.19.1")  # a success clears the pair, not the username's count
+    lockout = limiter.check("ann", "10.9.9.9")
+    assert lockout is not None and not lockout.per_address
+    assert lockout.retry_after == pytest.approx(15 * 60 - 19 * 30)
+    assert lockout.message("ann") == (
+        "Too many failed sign-ins for 'ann'. Try again in 6 minutes, or ask an admin to reset the password."
+    )
+    assert limiter.check("bob", "10.0.0.1") is None, "another user is not locked out"
+    clock.now += lockout.retry_after
+    assert limiter.check("ann", "10.9.9.9") is None, "the oldest failure left the window"
+
+
 def test_the_limiter_remembers_a_bounded_number_of_pairs() -> None:
     limiter = LoginLimiter(clock=Clock(), max_failures=1, max_tracked=3)
     for user in ("a", "b", "c", "d"):
@@ -62,3 +82,5 @@ def test_bad_limits_are_refused() -> None:
         LoginLimiter(max_failures=0)
     with pytest.raises(ValueError, match="window must be positive, got 0"):
         LoginLimiter(window=0)
+    with pytest.raises(ValueError, match="max_failures_per_username must be at least 1, got 0"):
+        LoginLimiter(max_failures_per_username=0)
