@@ -63,7 +63,15 @@ def update_user(
     active: bool | None = None,
     password: str | None = None,
 ) -> User:
-    """Change a user's role, active flag or password; each change is audited separately."""
+    """Change a user's role, active flag or password; each change is audited separately.
+
+    Raises InvalidRequestError (422), changing nothing, when the change would demote or deactivate the last active
+    admin: there must always be one, or nobody could manage users except through the command line.
+    """
+    new_role = user.role if role is None else str(Role(role))
+    new_active = user.active if active is None else active
+    if _is_active_admin(user.role, user.active) and not _is_active_admin(new_role, new_active):
+        _check_another_active_admin(session, user)
     if role is not None and str(Role(role)) != user.role:
         audit.record(session, actor, "user.set_role", "user", user.id, old=user.role, new=str(Role(role)))
         user.role = str(Role(role))
@@ -75,6 +83,28 @@ def update_user(
         audit.record(session, actor, "user.set_password", "user", user.id)
     session.flush()
     return user
+
+
+def _is_active_admin(role: str, active: bool) -> bool:
+    return role == str(Role.ADMIN) and active
+
+
+def _check_another_active_admin(session: Session, user: User) -> None:
+    """Raise InvalidRequestError unless an active admin other than ``user`` exists.
+
+    On PostgreSQL the active admins' rows are locked in id order, so that two admins demoting each other at once
+    are serialised and the second sees the first's change; SQLite has one writer at a time.
+    """
+    admins = session.scalars(
+        sa.select(User.id)
+        .where(User.role == str(Role.ADMIN), User.active.is_(True))
+        .order_by(User.id)
+        .with_for_update()
+    ).all()
+    if not any(admin_id != user.id for admin_id in admins):
+        raise InvalidRequestError(
+            f"{user.username} is the last active admin; make another user an admin first", kind="last-admin"
+        )
 
 
 def authenticate(session: Session, username: str, password: str) -> User:

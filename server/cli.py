@@ -236,6 +236,25 @@ def cmd_users_set_role(args: argparse.Namespace, settings: Settings) -> int:
     return _problem(run)
 
 
+def cmd_users_reactivate(args: argparse.Namespace, settings: Settings) -> int:
+    from server import accounts
+    from server.audit import CLI
+
+    database = _database(settings)
+
+    def run() -> int:
+        with database.transaction() as session:
+            user = accounts.user_by_name(session, args.username)
+            if user.active:
+                _print(f"user {user.username} is already active")
+                return EXIT_OK
+            accounts.update_user(session, user, actor=CLI, active=True)
+            _print(f"user {user.username} is active again")
+        return EXIT_OK
+
+    return _problem(run)
+
+
 def _show_token(kind: str, owner: str, token_id: int, name: str, secret: str) -> None:
     _print(f"token {token_id} ({name!r}) for {kind} {owner}; it is shown only now, store it:", secret)
 
@@ -503,6 +522,9 @@ def build_parser() -> argparse.ArgumentParser:
     set_role.add_argument("username")
     set_role.add_argument("role", choices=("evaluator", "operator", "admin"))
     set_role.set_defaults(handler=cmd_users_set_role)
+    reactivate = users.add_parser("reactivate", help="make a deactivated user active again")
+    reactivate.add_argument("username")
+    reactivate.set_defaults(handler=cmd_users_reactivate)
     token = users.add_parser("token", help="issue an API token for a user (printed once)")
     token.add_argument("username")
     token.add_argument("--name", default="cli", help="label of the token")

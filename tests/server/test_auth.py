@@ -239,3 +239,42 @@ def test_failures_from_many_addresses_still_lock_the_username(api: Stack, limite
     assert locked.json()["detail"] == hidden["detail"].replace("nobody-at-all", username)
     assert "from your address" not in locked.json()["detail"]
     assert attempt("192.0.2.3", {"username": "wam1-operator", "password": "password123"}) == 201, "others sign in"
+
+
+def test_the_last_admin_can_be_neither_demoted_nor_deactivated(api: Stack) -> None:
+    admin = api.team.admin_id
+    for change in ({"role": "operator"}, {"role": "evaluator", "active": True}, {"active": False}):
+        response = api.admin.patch(f"/api/v1/users/{admin}", json=change)
+        assert response.status_code == 422, (change, response.text)
+        assert response.headers["content-type"] == "application/problem+json"
+        assert response.json()["detail"] == "wam1-admin is the last active admin; make another user an admin first"
+    assert api.admin.get("/api/v1/me").json()["role"] == "admin"
+    assert api.admin.get(f"/api/v1/users/{admin}").json()["active"] is True
+    events = api.admin.get("/api/v1/audit", params={"target_type": "user", "target_id": admin}).json()["items"]
+    assert events == [], "a refused change leaves no audit event"
+
+
+def test_an_admin_may_step_down_once_another_admin_exists(api: Stack) -> None:
+    created = api.admin.post("/api/v1/users", json={"username": "second-admin", "password": "password123"})
+    second = created.json()["id"]
+    try:
+        assert api.admin.patch(f"/api/v1/users/{second}", json={"role": "admin"}).status_code == 200
+        assert api.admin.patch(f"/api/v1/users/{second}", json={"active": False}).status_code == 200
+        refused = api.admin.patch(f"/api/v1/users/{api.team.admin_id}", json={"role": "operator"})
+        assert refused.status_code == 422, "a deactivated admin does not count"
+        assert api.admin.patch(f"/api/v1/users/{second}", json={"active": True}).status_code == 200
+        token = api.admin.post(f"/api/v1/users/{second}/tokens", json={"name": "t"}).json()["token"]
+        demoted = api.client(token).patch(f"/api/v1/users/{api.team.admin_id}", json={"role": "operator"})
+        assert demoted.status_code == 200 and demoted.json()["role"] == "operator"
+        back = api.client(token).patch(f"/api/v1/users/{api.team.admin_id}", json={"role": "admin"})
+        assert back.status_code == 200
+        assert api.admin.patch(f"/api/v1/users/{second}", json={"role": "evaluator"}).status_code == 200
+    finally:
+        with api.database.transaction() as session:
+            session.execute(
+                sa.text("UPDATE users SET role = 'admin', active = :t WHERE id = :i"),
+                {"t": True, "i": api.team.admin_id},
+            )
+            session.execute(
+                sa.text("UPDATE users SET role = 'evaluator', active = :f WHERE id = :i"), {"f": False, "i": second}
+            )

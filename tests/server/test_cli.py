@@ -105,6 +105,35 @@ def test_users_are_created_listed_changed_and_given_tokens(env: Path, cli: Cli) 
     assert cli("users", "set-role", "nobody", "admin")[2] == "courtside-server: no user named 'nobody'\n"
 
 
+def test_users_are_reactivated_and_the_last_admin_keeps_the_role(env: Path, cli: Cli) -> None:
+    cli("migrate")
+    cli("users", "create", "root", "--role", "admin", "--password-stdin", stdin="long-password\n")
+    cli("users", "create", "dora", "--password-stdin", stdin="long-password\n")
+    code, _, err = cli("users", "set-role", "root", "operator")
+    assert (code, err) == (1, "courtside-server: root is the last active admin; make another user an admin first\n")
+    database = _database(env)
+    try:
+        with database.transaction() as session:
+            session.execute(sa.text("UPDATE users SET active = :f WHERE username = 'dora'"), {"f": False})
+    finally:
+        database.dispose()
+    assert cli("users", "reactivate", "dora") == (0, "user dora is active again\n", "")
+    assert re.search(r"2\s+dora\s+evaluator\s+yes", cli("users", "list")[1])
+    assert cli("users", "reactivate", "dora") == (0, "user dora is already active\n", "")
+    assert cli("users", "reactivate", "nobody") == (1, "", "courtside-server: no user named 'nobody'\n")
+    database = _database(env)
+    try:
+        with database.reading() as session:
+            events = session.execute(
+                sa.text(
+                    "SELECT action, actor FROM audit_events WHERE target_type = 'user' AND target_id = 2 ORDER BY id"
+                )
+            ).all()
+    finally:
+        database.dispose()
+    assert [tuple(e) for e in events] == [("user.create", "system:cli"), ("user.activate", "system:cli")]
+
+
 def test_robots_are_created_and_given_tokens(env: Path, cli: Cli) -> None:
     cli("migrate")
     code, out, _ = cli("robots", "create", "wam1")
