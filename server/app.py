@@ -23,6 +23,7 @@ from typing import Any
 from fastapi import FastAPI
 from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from courtside import __version__
@@ -57,8 +58,19 @@ def default_extensions() -> list[Extension]:
     return found
 
 
+CLIENT_CLOSED_REQUEST = 499
+"""The status the access log records for a request whose client went away before it was answered (the
+conventional "client closed request"); no response is sent for it."""
+
+
 class RequestLogMiddleware:
-    """Logs every HTTP request as the event ``http.request`` with method, path, status and duration."""
+    """Logs every HTTP request as the event ``http.request`` with method, path, status and duration.
+
+    A client that disconnects before it is answered (an upload abandoned mid-body, a connection dropped while
+    the body is read) is a client abort, not a server error: it is logged as ``request.aborted`` (a warning) and
+    its ``http.request`` line records status 499. Starlette's ``ClientDisconnect`` raised by reading the body
+    of such a request ends here, so it is neither answered with a 500 nor logged as ``request.failed``.
+    """
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -69,16 +81,38 @@ class RequestLogMiddleware:
             return
         start = time.perf_counter()
         status = 500
+        started = False
+        gone = False
+
+        async def receive_and_watch() -> Message:
+            nonlocal gone
+            message = await receive()
+            if message["type"] == "http.disconnect" and not started:
+                gone = True
+            return message
 
         async def send_and_record(message: Message) -> None:
-            nonlocal status
+            nonlocal status, started
             if message["type"] == "http.response.start":
+                started = True
                 status = message["status"]
             await send(message)
 
         try:
-            await self.app(scope, receive, send_and_record)
+            await self.app(scope, receive_and_watch, send_and_record)
+        except ClientDisconnect:
+            gone = True
         finally:
+            if gone:
+                status = CLIENT_CLOSED_REQUEST
+                log_event(
+                    logger,
+                    "request.aborted",
+                    level=logging.WARNING,
+                    method=scope["method"],
+                    path=scope["path"],
+                    status=status,
+                )
             log_event(
                 logger,
                 "http.request",
@@ -155,6 +189,10 @@ def create_app(
         from server.jobs import Worker, limit_blas_threads
 
         limit_blas_threads()
+        blobs: BlobStore = app.state.blobs
+        stale = blobs.remove_stale_staged()
+        if stale:
+            log_event(logger, "staging.cleaned", removed=len(stale), directory=str(blobs.staging_dir))
         worker = None
         if settings.embedded_worker:
             worker = Worker(db, settings, name="embedded")

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
+import stat
+import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +19,12 @@ from pathlib import Path
 from server.errors import ProblemError
 
 CHUNK_BYTES = 1024 * 1024
+STAGED_NAME = re.compile(r"upload-[0-9a-f]{32}\.part")
+"""The name of a staging file (see :class:`Stager`); nothing else in the staging directory is touched."""
+STALE_STAGED_SECONDS = 600.0
+"""A staging file not written to for this long belongs to no live upload: an upload being received is written to
+as its chunks arrive and is ingested (then moved or removed) within seconds of its last chunk. Younger files may be
+another process's upload in progress (a second server on the same data directory, the CLI's import)."""
 
 
 class UploadTooLargeError(ProblemError):
@@ -40,7 +49,7 @@ class Stager:
 
     def __init__(self, staging_dir: Path, limit: int) -> None:
         staging_dir.mkdir(parents=True, exist_ok=True)
-        self.path = staging_dir / f"upload-{uuid.uuid4().hex}.part"
+        self.path = staging_dir / f"upload-{uuid.uuid4().hex}.part"  # matches STAGED_NAME
         self.limit = limit
         self.size = 0
         self._hash = hashlib.sha256()
@@ -93,6 +102,30 @@ class BlobStore:
 
     def stager(self, limit: int) -> Stager:
         return Stager(self.staging_dir, limit)
+
+    def remove_stale_staged(self, older_than: float = STALE_STAGED_SECONDS) -> list[str]:
+        """Delete the staging files last written more than ``older_than`` seconds ago; their names.
+
+        They are partial uploads left by a server that crashed or was killed while receiving them (an upload that
+        fails while the server runs removes its own file); no reader ever looks at them. Only regular files named
+        as :class:`Stager` names them are considered.
+        """
+        if not self.staging_dir.is_dir():
+            return []
+        cutoff = time.time() - older_than
+        removed = []
+        for path in sorted(self.staging_dir.iterdir()):
+            if STAGED_NAME.fullmatch(path.name) is None:
+                continue
+            try:
+                info = path.lstat()
+                if not stat.S_ISREG(info.st_mode) or info.st_mtime > cutoff:
+                    continue
+                path.unlink()
+            except FileNotFoundError:
+                continue
+            removed.append(path.name)
+        return removed
 
     def stage_file(self, source: Path, limit: int) -> StagedUpload:
         """Stage a local file the way an upload is staged (the CLI and tests use it)."""
