@@ -31,6 +31,20 @@ VERSION = 2
 """The newest document version this library writes; :data:`READABLE_VERSIONS` are read."""
 READABLE_VERSIONS = (1, 2)
 
+DURATION_BOUNDS = (0.05, 10.0)
+"""Nominal duration a document may give a stroke, s: a swing lasts tenths of a second; a few seconds at most."""
+HIT_PHASE_BOUNDS = (0.05, 0.95)
+"""Phase a document may put the hit at: inside the stroke, with some swing before and after it."""
+CENTER_BOUNDS = (-1.0, 2.0)
+"""Phase a basis centre may sit at: within one phase range of the stroke's [0, 1]."""
+WIDTH_BOUNDS = (1e-3, 10.0)
+"""Width (standard deviation) of a basis Gaussian, in phase units: from a thousandth of the stroke (narrower
+than any fit uses) to ten strokes (a Gaussian wider than that is flat over the phase range)."""
+MAX_ABS_WEIGHT = 1e3
+"""Largest magnitude of a weight mean, rad (a joint's reach is a few rad)."""
+MAX_ABS_VARIANCE = MAX_ABS_WEIGHT**2
+"""Largest magnitude of an entry of the weight or noise covariance, rad² (a standard deviation of MAX_ABS_WEIGHT)."""
+
 
 @dataclass(frozen=True, eq=False)
 class StrokePrimitive:
@@ -176,7 +190,8 @@ class StrokePrimitive:
         ------
         ValueError
             Wrong format or version, checksum mismatch (of the primitive or of its ProMP), missing or unexpected
-            fields, shape mismatches, non-finite numbers, ``duration`` <= 0, ``hit_phase`` outside (0, 1).
+            fields, shape mismatches, non-finite numbers, ``duration`` <= 0, ``hit_phase`` outside (0, 1), and any
+            quantity outside what a real stroke can have (:func:`check_bounds`).
         """
         version = data.get("version") if isinstance(data, dict) else None
         if isinstance(version, bool) or version not in READABLE_VERSIONS:
@@ -204,6 +219,7 @@ class StrokePrimitive:
         primitive = cls(promp, duration, hit_phase, tuple(names), aim, search)
         if version >= 2 and primitive.document_version == 1:
             raise ValueError("a version 2 stroke primitive must carry a non-nominal aim or a search")
+        check_bounds(primitive)
         return primitive
 
     @classmethod
@@ -216,3 +232,45 @@ class StrokePrimitive:
             f"StrokePrimitive(n_dofs={self.promp.n_dofs}, n_basis={self.promp.n_basis}, "
             f"duration={self.duration!r}, hit_phase={self.hit_phase!r}, checksum={self.checksum[:12]}…)"
         )
+
+
+def _within(value: float, bounds: tuple[float, float], name: str, unit: str) -> None:
+    low, high = bounds
+    if not low <= value <= high:
+        raise ValueError(f"{name} must lie in [{low:g}, {high:g}]{unit}, got {value!r}")
+
+
+def _entries_within(values: NDArray[np.float64], bounds: tuple[float, float], name: str, unit: str) -> None:
+    low, high = bounds
+    outside = ~((values >= low) & (values <= high))
+    if outside.any():
+        index = tuple(int(i) for i in np.argwhere(outside)[0])
+        where = index[0] if len(index) == 1 else index
+        raise ValueError(f"{name} must lie in [{low:g}, {high:g}]{unit}, got {float(values[index])!r} at index {where}")
+
+
+def check_bounds(primitive: StrokePrimitive) -> None:
+    """Refuse a primitive with a physical quantity outside what a real stroke can have.
+
+    Every document is held to these bounds when it is read (:meth:`StrokePrimitive.from_document`): the duration
+    (:data:`DURATION_BOUNDS`), the hit phase (:data:`HIT_PHASE_BOUNDS`), the basis centres and widths
+    (:data:`CENTER_BOUNDS`, :data:`WIDTH_BOUNDS`), the weight means (±:data:`MAX_ABS_WEIGHT`) and the entries of
+    the weight and noise covariances (±:data:`MAX_ABS_VARIANCE`). A finite number beyond them is no stroke, and
+    the arithmetic of the safety gate and the controller on it can overflow or lose every digit.
+
+    Raises
+    ------
+    ValueError
+        Naming the first field out of bounds, its bounds and its value.
+    """
+    _within(primitive.duration, DURATION_BOUNDS, "duration", " s")
+    _within(primitive.hit_phase, HIT_PHASE_BOUNDS, "hit_phase", "")
+    promp = primitive.promp
+    basis = promp.basis_functions
+    _entries_within(basis.centers, CENTER_BOUNDS, "promp basis centers", " (phase)")
+    _entries_within(basis.widths, WIDTH_BOUNDS, "promp basis widths", " (phase)")
+    weight = (-MAX_ABS_WEIGHT, MAX_ABS_WEIGHT)
+    variance = (-MAX_ABS_VARIANCE, MAX_ABS_VARIANCE)
+    _entries_within(promp.weight_mean, weight, "promp weight_mean", " rad")
+    _entries_within(promp.weight_cov, variance, "promp weight_cov", " rad²")
+    _entries_within(promp.noise_cov, variance, "promp noise_cov", " rad²")

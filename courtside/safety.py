@@ -14,8 +14,10 @@ Three checks:
   or reaches it only with accelerations no arm has; the controller would refuse or miss every such stroke. The
   refinement gate runs it when given acceleration limits (:func:`courtside.refinement.refine_primitive`).
 
-A NaN or infinite value is always a violation, never a pass. Limits come in as arrays (the robot model lives in
-``courtside.kinematics``; ``RobotModel.limits(names)`` gives them for the joints named, in that order).
+A NaN or infinite value is always a violation, never a pass, and so is whatever the gate cannot evaluate in finite
+arithmetic (a band whose variance overflows, a duration whose square overflows or underflows). Limits come in as
+arrays (the robot model lives in ``courtside.kinematics``; ``RobotModel.limits(names)`` gives them for the joints
+named, in that order).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
@@ -223,28 +226,24 @@ def check_primitive(
     n_sigma = validation.non_negative_float(n_sigma, "n_sigma")
     n_steps = validation.count(n_steps, "n_steps", minimum=2)
     phase = np.linspace(0.0, 1.0, n_steps)
-    dist = primitive.promp.distribution(phase, duration=primitive.duration)
-    position_band = n_sigma * dist.position_std
-    velocity_band = n_sigma * dist.velocity_std
-    names = primitive.joint_names
-    position = _band(
-        names,
-        "position",
-        phase,
-        dist.position_mean - position_band,
-        dist.position_mean + position_band,
-        low,
-        high,
-    )
-    velocity = _band(
-        names,
-        "velocity",
-        phase,
-        dist.velocity_mean - velocity_band,
-        dist.velocity_mean + velocity_band,
-        -speed,
-        speed,
-    )
+    duration = primitive.duration
+    squared = duration * duration  # a float: inf when it overflows, 0 when it underflows (no exception)
+    timing_evaluable = math.isfinite(squared) and squared >= sys.float_info.min
+    # Whatever overflows is a non-finite band, hence a violation: no warning, no exception, never a pass.
+    with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
+        dist = primitive.promp.distribution(phase, duration=duration if timing_evaluable else 1.0)
+        position_band = n_sigma * dist.position_std
+        position_low, position_high = dist.position_mean - position_band, dist.position_mean + position_band
+        if timing_evaluable:
+            velocity_band = n_sigma * dist.velocity_std
+            velocity_low, velocity_high = dist.velocity_mean - velocity_band, dist.velocity_mean + velocity_band
+        else:
+            # Velocities scale by 1/duration and their variance by 1/duration², which float64 cannot hold: a
+            # velocity divided by an overflowed duration² would come out as exactly 0 and pass.
+            velocity_low = velocity_high = np.full_like(dist.velocity_mean, np.nan)
+        names = primitive.joint_names
+        position = _band(names, "position", phase, position_low, position_high, low, high)
+        velocity = _band(names, "velocity", phase, velocity_low, velocity_high, -speed, speed)
     margins = tuple(
         JointMargin(name, float(p), float(v)) for name, p, v in zip(names, position[1], velocity[1], strict=True)
     )

@@ -471,7 +471,13 @@ class RefineRequest(_Request):
     tol: float = Field(
         default=1e-4, gt=0, allow_inf_nan=False, description="Convergence threshold on the log-likelihood change."
     )
-    n_sigma: float = Field(default=2.0, gt=0, le=10, description="The safety gate checks mean ± n_sigma σ.")
+    n_sigma: float = Field(
+        default=2.0,
+        ge=0.5,
+        le=10,
+        allow_inf_nan=False,
+        description="The safety gate checks mean ± n_sigma σ, in [0.5, 10]: a narrower band gates the mean alone.",
+    )
     source: Literal["auto", "exploration", "measured"] = Field(
         default="auto",
         description=(

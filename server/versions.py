@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 from courtside.frames import ARM_JOINT_NAMES
 from courtside.kinematics import RobotModel
 from courtside.logs import log_event
-from courtside.primitive import StrokePrimitive
+from courtside.primitive import StrokePrimitive, check_bounds
 from courtside.safety import check_primitive
 from server import audit
 from server.audit import Actor
@@ -84,7 +84,14 @@ def create_version(
     fit: dict[str, Any] | None = None,
     note: str | None = None,
 ) -> PrimitiveVersion:
-    """Store a new candidate version of ``robot_id`` with the next version number. Flushes; the caller commits."""
+    """Store a new candidate version of ``robot_id`` with the next version number. Flushes; the caller commits.
+
+    422 for a primitive outside what a document may hold (:func:`courtside.primitive.check_bounds`): every stored
+    version must load again, on the server and on the robot."""
+    try:
+        check_bounds(primitive)
+    except ValueError as exc:
+        raise InvalidRequestError(f"not a valid stroke primitive: {exc}", kind="invalid-primitive") from exc
     number = session.execute(
         sa.update(Robot)
         .where(Robot.id == robot_id)

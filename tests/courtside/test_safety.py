@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 
 import numpy as np
 import pytest
@@ -268,3 +269,34 @@ def test_malformed_primitive_checks_are_refused(change: dict, message: str) -> N
         check_primitive(primitive(), **{**LIMITS, **change})
     with pytest.raises(ValueError, match=exactly("primitive must be a StrokePrimitive, got ProMP")):
         check_primitive(primitive().promp, **LIMITS)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("duration", [1e200, 1e-200])
+def test_a_timing_the_gate_cannot_evaluate_in_finite_arithmetic_is_refused(duration: float) -> None:
+    """duration² overflows (velocities would come out as exactly 0) or underflows (they would overflow): the gate
+    refuses, never raises and never passes."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        report = check_primitive(primitive(duration=duration), **LIMITS)
+    assert not report.ok
+    assert {v.quantity for v in report.violations} == {"velocity"}
+    assert {v.joint for v in report.violations} == set(ARM_JOINT_NAMES)
+    json.dumps(report.to_dict(), allow_nan=False)
+    assert not gate_version(primitive(duration=duration), GateLimits(LOWER, UPPER, VELOCITY)).ok
+
+
+@pytest.mark.parametrize("n_sigma", [0.0, 2.0, 1e-300])
+def test_a_primitive_whose_bands_overflow_is_refused(n_sigma: float) -> None:
+    """A weight covariance of 1e307 rad² is finite, its velocity variance is not: the band is a violation, found
+    without a floating-point warning or error escaping the gate."""
+    base = primitive()
+    cov = 1e307 * np.eye(base.promp.n_weights)
+    promp = ProMP(base.promp.basis_functions, base.promp.weight_mean, cov, 1e-6 * np.eye(7))
+    huge = StrokePrimitive(promp, duration=0.5, hit_phase=0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        report = check_primitive(huge, n_sigma=n_sigma, **LIMITS)
+        assert not gate_version(huge, GateLimits(LOWER, UPPER, VELOCITY), n_sigma=n_sigma).ok
+    assert not report.ok
+    assert "velocity" in {v.quantity for v in report.violations}
+    json.dumps(report.to_dict(), allow_nan=False)

@@ -188,6 +188,11 @@ def test_requests_that_cannot_be_refined_are_refused_with_a_reason(api: Stack) -
             422,
             "body.n_eff: n_eff must be 'n', 'kish' or a finite number > 0",
         ),
+        (
+            {"base_version_id": base_id, "n_sigma": 1e-300},
+            422,
+            "body.n_sigma: Input should be greater than or equal to 0.5",
+        ),
     ]
     for body, status, detail in cases:
         response = api.operator.post("/api/v1/jobs/refine", json=body)

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import pytest
 
 from courtside.primitive import StrokePrimitive
+from courtside.promp.document import seal
 from server import versions
 from server.audit import CLI
+from server.errors import InvalidRequestError
 from tests.factories import shared_primitive
 from tests.server.conftest import Stack
 from tests.server.factories import base_primitive, model
@@ -184,6 +187,63 @@ def test_importing_a_document_through_the_api(api: Stack, other_primitive: Strok
     assert refused.status_code == 422
     assert refused.json()["detail"].startswith("not a valid stroke primitive:")
     assert "checksum" in refused.json()["detail"]
+
+
+def _resealed(primitive: StrokePrimitive, promp_changes: dict[str, Any], **changes: Any) -> dict[str, Any]:
+    """The primitive's document with fields changed and both checksums (ProMP and primitive) made right again.
+
+    ``promp_changes`` sets every entry of a ProMP list (``weight_mean``, ``basis.widths``…) to one number."""
+    document = primitive.to_document()
+    promp = {key: value for key, value in document["promp"].items() if key != "checksum"}
+    for key, value in promp_changes.items():
+        if key.startswith("basis."):
+            name = key.removeprefix("basis.")
+            promp["basis"] = {**promp["basis"], name: [value] * len(promp["basis"][name])}
+        else:
+            promp[key] = [value] * len(promp[key])
+    content = {key: value for key, value in document.items() if key != "checksum"}
+    content.update(changes, promp=seal(promp))
+    return seal(content)
+
+
+@pytest.mark.parametrize(
+    ("promp_changes", "changes", "field"),
+    [
+        ({}, {"duration": 1e200}, "duration"),
+        ({}, {"duration": 1e100}, "duration"),
+        ({}, {"duration": 1e-3}, "duration"),
+        ({}, {"hit_phase": 1e-300}, "hit_phase"),
+        ({}, {"hit_phase": 0.999}, "hit_phase"),
+        ({"basis.widths": 1e300}, {}, "widths"),
+        ({"basis.widths": 1e-300}, {}, "widths"),
+        ({"basis.centers": 1e10}, {}, "centers"),
+        ({"weight_mean": 1e10}, {}, "weight_mean"),
+    ],
+)
+def test_a_document_outside_what_a_stroke_can_be_is_refused_naming_the_field(
+    api: Stack, other_primitive: StrokePrimitive, promp_changes: dict[str, Any], changes: dict[str, Any], field: str
+) -> None:
+    document = _resealed(other_primitive, promp_changes, **changes)
+    refused = api.operator.post("/api/v1/primitives", json={"robot_id": api.team.robot_id, "parameters": document})
+    assert refused.status_code == 422, refused.json().get("detail")
+    detail = refused.json()["detail"]
+    assert detail.startswith("not a valid stroke primitive:") and field in detail
+    assert "checksum" not in detail
+    assert api.count("primitive_versions") == 0
+
+
+def test_a_document_at_the_bounds_still_loads(api: Stack, other_primitive: StrokePrimitive) -> None:
+    document = _resealed(other_primitive, {}, duration=10.0, hit_phase=0.95)
+    created = api.operator.post("/api/v1/primitives", json={"robot_id": api.team.robot_id, "parameters": document})
+    assert created.status_code == 201, created.json().get("detail")
+
+
+def test_a_primitive_outside_the_document_bounds_is_never_stored(api: Stack, other_primitive: StrokePrimitive) -> None:
+    """A version is stored only if its document loads again (a refinement's candidate is built in code)."""
+    slow = StrokePrimitive(other_primitive.promp, 20.0, other_primitive.hit_phase, other_primitive.joint_names)
+    with pytest.raises(InvalidRequestError, match=r"duration must lie in \[0.05, 10\] s, got 20.0"):
+        _candidate(api, slow)
+    assert api.count("primitive_versions") == 0
 
 
 def test_version_numbers_count_per_robot(api: Stack, other_primitive: StrokePrimitive) -> None:
