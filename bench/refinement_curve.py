@@ -24,8 +24,9 @@ weight-space subspace (``search-*``, the server's default being ``search-rank``)
 the simulated evaluator at confusion P. ``--ceiling-balls N`` adds the ceiling: the default search driven by the
 exact reward for N training balls per seed, evaluated on the same balls.
 
-Seeds: the report's are 10-14 with evaluation balls from 5·10⁶; the search's settings were chosen on seeds
-100-102 with evaluation balls from 10⁶ (``TUNING_SEEDS``), and earlier runs used seeds 0-2. Intervals are
+Seeds: the next report's are 20-24 with evaluation balls from 7·10⁶ (``REPORT_SEEDS``); runs 3 and 4 reported on
+seeds 10-14 with balls from 5·10⁶, which run 4's choice of the default spent; the search's settings were chosen on
+seeds 100-102 with evaluation balls from 10⁶ (``TUNING_SEEDS``), and earlier runs used seeds 0-2. Intervals are
 percentile intervals of a two-stage bootstrap that resamples seeds and then balls within each seed.
 
     .venv/bin/python bench/refinement_curve.py            # the report: 5 seeds, REPORT_VARIANTS and the ceiling
@@ -84,9 +85,11 @@ EVAL_OFFSET = 1_000_000
 """Evaluation balls have indices from here on, training balls from 0: the two never meet."""
 TUNING_SEEDS = (100, 101, 102)
 """The lab seeds the search's settings were chosen on (with evaluation balls from EVAL_OFFSET)."""
-REPORT_SEEDS = (10, 11, 12, 13, 14)
-REPORT_EVAL_OFFSET = 5_000_000
-"""The report's seeds and evaluation balls: none of them was played while any setting was chosen."""
+REPORT_SEEDS = (20, 21, 22, 23, 24)
+REPORT_EVAL_OFFSET = 7_000_000
+"""The next report's seeds and evaluation balls: none of them was played while any setting was chosen. Runs 3
+and 4 reported on seeds 10-14 with balls from 5·10⁶; run 4 then chose the default between two settings on
+them, so they are spent as held-out seeds (``--seeds 10,11,12,13,14 --eval-offset 5000000`` repeats them)."""
 JOB_MAX_ITER = 20
 JOB_TOL = 1e-4
 """The server's refinement job defaults (``courtside.schemas.RefineRequest``)."""
@@ -208,7 +211,7 @@ VARIANTS = {
 """``ours-weights`` is what the server's refinement job does by default (β = 1, N_eff = N, prior ``hold``, strokes
 from their recorded exploration, the aiming gate); ``ours-measured`` the same from the measured strokes."""
 MAIN = "b1"
-DEFAULT_VARIANT = "search-w1-softmax"
+DEFAULT_VARIANT = "search-rank"
 """The server's default method, measured as this variant."""
 REPORT_VARIANTS = (DEFAULT_VARIANT, "table2", "ours-weights", f"{DEFAULT_VARIANT}@c0.3")
 """What a run without ``--variants`` measures (docs/experiment.md, run 3): the default, the paper's own protocol,

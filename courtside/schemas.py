@@ -425,10 +425,10 @@ class RefineRequest(_Request):
         ),
     )
     weighting: Literal["rank", "reps", "softmax"] = Field(
-        default="softmax",
+        default="rank",
         description=(
-            "search: how scored strokes are weighted: 'softmax' (exp(β r), the default), 'rank' (CMA-ES log-rank "
-            "weights on the better half) or 'reps' (softmax at the temperature that keeps the weights' KL "
+            "search: how scored strokes are weighted: 'rank' (CMA-ES log-rank weights on the better half, the "
+            "default), 'softmax' (exp(β r)) or 'reps' (softmax at the temperature that keeps the weights' KL "
             "divergence at kl_bound)."
         ),
     )
@@ -443,14 +443,14 @@ class RefineRequest(_Request):
         description="search: the fraction of the way the mean moves to the weighted recombination, in (0, 1].",
     )
     adapt_step: bool = Field(
-        default=False,
+        default=True,
         description=(
-            "search: whether the step size σ adapts (cumulative step-size adaptation, CMA-ES's CSA); off, σ stays "
-            "and only the mean and the covariance move."
+            "search: whether the step size σ adapts (cumulative step-size adaptation, CMA-ES's CSA, the default); "
+            "off, σ stays and only the mean and the covariance move."
         ),
     )
     reuse: int = Field(
-        default=1,
+        default=3,
         ge=1,
         le=10,
         description=(

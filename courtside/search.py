@@ -48,9 +48,8 @@ WEIGHTINGS: tuple[str, ...] = ("softmax", "rank", "reps")
 DEFAULT_AIM_SCALES = {"face_pitch": 0.05, "face_yaw": 0.03, "hit_time_offset": 0.004, "speed": 0.06}
 """The initial standard deviation of each aim parameter: about 2.9° and 1.7° of face, 4 ms, 6 % of speed —
 enough to change a return, small enough that most explored strokes stay good tennis."""
-DEFAULT_WEIGHT_SCALE = 1.0
-"""The initial standard deviation of each weight-space coordinate, in units of the conditioned ProMP's own: the
-spread the conditioned ProMP's own samples have along each direction."""
+DEFAULT_WEIGHT_SCALE = 0.5
+"""The initial standard deviation of each weight-space coordinate, in units of the conditioned ProMP's own."""
 DEFAULT_N_DIRECTIONS = 3
 MAX_DIRECTIONS = 10
 MAX_ABS_Z = 10.0

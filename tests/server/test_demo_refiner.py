@@ -50,7 +50,7 @@ def test_the_demo_starts_a_search_at_once_then_refines_every_n_scores(
     second = refiner.tick()
     assert second is not None
     payload = stack.operator.get(f"/api/v1/jobs/{second}").json()["payload"]
-    assert (payload["method"], payload["base_version_id"], payload["weighting"]) == ("search", pulled["id"], "softmax")
+    assert (payload["method"], payload["base_version_id"], payload["weighting"]) == ("search", pulled["id"], "rank")
     assert Worker(stack.database, settings).run_once() is True
     result = stack.operator.get(f"/api/v1/jobs/{second}").json()["result"]
     assert (result["started"], result["n_used"]) == (False, 3)

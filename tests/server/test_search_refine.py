@@ -102,8 +102,8 @@ def test_a_search_from_a_version_without_one_starts_it_without_strokes(api: Stac
     assert started.status_code == 202, started.text
     job = started.json()
     defaults = job["payload"]
-    assert (defaults["method"], defaults["weighting"], defaults["beta"]) == ("search", "softmax", 1.0)
-    assert (defaults["adapt_step"], defaults["reuse"]) == (False, 1)
+    assert (defaults["method"], defaults["weighting"], defaults["beta"]) == ("search", "rank", 1.0)
+    assert (defaults["adapt_step"], defaults["reuse"]) == (True, 3)
     _work(api)
     done = _finished(api, job["id"])
     assert done["result"]["method"] == "search" and done["result"]["started"] is True
@@ -116,7 +116,7 @@ def test_a_search_from_a_version_without_one_starts_it_without_strokes(api: Stac
     np.testing.assert_allclose(candidate.search.mean, expected.search.mean)
     np.testing.assert_allclose(candidate.promp.weight_mean, shared_primitive().promp.weight_mean)
     fit = version["fit"]
-    assert (fit["method"], fit["started"], fit["weighting"], fit["adapt_step"]) == ("search", True, "softmax", False)
+    assert (fit["method"], fit["started"], fit["weighting"], fit["adapt_step"]) == ("search", True, "rank", True)
     assert fit["std"]["face_pitch"] == pytest.approx(float(expected.search.std()[0]))
     assert version["safety"]["ok"] is True and "conditioning" in version["safety"]
     # The base's strokes are outside the new search's window (its parent has no search distribution).
@@ -246,25 +246,27 @@ def test_a_job_queued_without_a_method_runs_as_weighted_em(api: Stack) -> None:
     assert method_of({"beta": 1.0, "n_eff": 3.0}) == "weighted-em" and method_of(None) == "weighted-em"
 
 
-def test_the_step_size_stays_unless_asked_to_adapt_and_old_search_jobs_adapt_it(api: Stack) -> None:
-    """By default a search keeps σ (only the mean and covariance move); ``adapt_step`` turns CSA on, and a search
-    payload queued before the setting existed runs with CSA, as it did then."""
+def test_the_step_size_adapts_unless_held_and_old_search_jobs_adapt_it(api: Stack) -> None:
+    """By default a search adapts σ (CSA); ``adapt_step: false`` holds it (only the mean and covariance move), and
+    a search payload queued before the setting existed runs with CSA, as it did then."""
     primitive = _searching_base()
     base_id, checksum = api.publish_base(primitive)
     _scored_round(api, base_id, checksum, _samples(primitive, PITCHES, seed=7), ROUND_SCORES)
-    steps = {}
-    for name, body in (("default", {}), ("adapting", {"adapt_step": True})):
+    steps, jobs = {}, {}
+    for name, body in (("held", {"adapt_step": False}), ("adapting", {})):
         job = api.operator.post(
             "/api/v1/jobs/refine", json={"base_version_id": base_id, "method": "search", "weighting": "rank", **body}
         ).json()
         _work(api)
         steps[name] = _version(api, _finished(api, job["id"])["result"]["version_id"])["fit"]["step"]
-    legacy = api.operator.get(f"/api/v1/jobs/{job['id']}").json()["payload"]
+        jobs[name] = job["id"]
+    legacy = api.operator.get(f"/api/v1/jobs/{jobs['held']}").json()["payload"]
+    assert legacy["adapt_step"] is False
     del legacy["adapt_step"]
     with api.database.transaction() as session:
         job_id = enqueue(session, "refine", legacy, max_attempts=1, created_by_id=None).id
     _work(api)
     old = _version(api, _finished(api, job_id)["result"]["version_id"])["fit"]
-    assert steps["default"] == primitive.search.step  # type: ignore[union-attr]
+    assert steps["held"] == primitive.search.step  # type: ignore[union-attr]
     assert steps["adapting"] != primitive.search.step  # type: ignore[union-attr]
     assert (old["adapt_step"], old["step"]) == (True, steps["adapting"])

@@ -26,11 +26,11 @@ def test_the_refinement_form_offers_the_method_and_its_settings(users: Browserle
     client = users.signed_in(OPERATOR)
     page = client.get("/operator/refine").text
     assert re.findall(r'<input type="radio" name="method" value="([^"]+)"', page) == ["search", "weighted-em"]
-    assert _checked(page, "method") == [DEFAULT_METHOD] and _checked(page, "weighting") == ["softmax"]
+    assert _checked(page, "method") == [DEFAULT_METHOD] and _checked(page, "weighting") == ["rank"]
     assert re.findall(r'<input type="radio" name="weighting" value="([^"]+)"', page) == ["rank", "reps", "softmax"]
-    for field, value in (("kl_bound", "1"), ("mean_rate", "1"), ("reuse", "1")):
+    for field, value in (("kl_bound", "1"), ("mean_rate", "1"), ("reuse", "3")):
         assert re.search(rf'name="{field}" [^>]*value="{value}"', page), field
-    assert re.search(r'<input id="adapt-step" name="adapt_step" type="checkbox" value="on" aria', page)  # unchecked
+    assert re.search(r'<input id="adapt-step" name="adapt_step" type="checkbox" value="on" checked aria', page)
     assert 'id="method-search-help"' in page and "reward-weighted regression on the mean" in page
     assert 'id="kl-bound-help"' in page and 'id="reuse-help"' in page
 
