@@ -413,6 +413,7 @@ def refine_search(
     mean_rate: float = 1.0,
     adapt_step: bool = True,
     adapt_cov: bool = True,
+    centred: bool = False,
     lower: ArrayLike,
     upper: ArrayLike,
     velocity_limits: ArrayLike,
@@ -434,7 +435,7 @@ def refine_search(
         Their rewards (mean rubric score per stroke).
     behaviour_log_density : array, shape (n,)
         log q(θ) under the search distribution of the version each stroke was played with.
-    weighting, beta, kl_bound, mean_rate, adapt_step, adapt_cov
+    weighting, beta, kl_bound, mean_rate, adapt_step, adapt_cov, centred
         See :func:`courtside.search.update_search`.
     lower, upper, velocity_limits, acceleration_limits, n_sigma, min_feasible, condition_cov, targets
         The gate, as for :func:`refine_primitive`, applied to the candidate at its played timing; with
@@ -456,6 +457,7 @@ def refine_search(
         mean_rate=mean_rate,
         adapt_step=adapt_step,
         adapt_cov=adapt_cov,
+        centred=centred,
     )
     search = update.distribution
     promp = current.promp

@@ -385,6 +385,7 @@ def update_search(
     mean_rate: float = 1.0,
     adapt_step: bool = True,
     adapt_cov: bool = True,
+    centred: bool = False,
 ) -> SearchUpdate:
     """One CMA-ES-style update of ``current`` from scored strokes, some possibly drawn from earlier distributions.
 
@@ -404,6 +405,10 @@ def update_search(
         c_m in (0, 1]: the mean moves this fraction of the way to the weighted recombination.
     adapt_step, adapt_cov : bool
         Whether σ (CSA) and C (rank-μ) adapt.
+    centred : bool
+        Move the mean by Σ (w_i − ρ_i)(θ_i − m), the recombination weights minus the importance ratios (zero-sum
+        weights, as natural evolution strategies' utilities are), instead of Σ w_i (θ_i − m): strokes that all
+        score alike then leave the mean where it is, instead of moving it by their sample mean's noise.
     """
     points = np.atleast_2d(np.asarray(samples, dtype=float))
     n, d = points.shape
@@ -422,7 +427,8 @@ def update_search(
     mu_eff = float(1.0 / np.sum(weights * weights))
     sigma, cov, mean = current.step, current.cov, current.mean
     steps = (points - mean) / sigma  # y_i
-    shift = mean_rate * (weights @ (points - mean))
+    recombination = weights - ratios if centred else weights
+    shift = mean_rate * (recombination @ (points - mean))
     new_mean = mean + shift
 
     # Learning rates of Hansen's tutorial (2016), rank-μ only (no rank-one update).

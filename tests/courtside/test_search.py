@@ -133,6 +133,25 @@ def test_the_update_moves_toward_better_strokes_on_a_noisy_objective() -> None:
     assert end < 0.4 * start
 
 
+def test_centred_weights_leave_the_mean_where_equal_scores_cannot_move_it() -> None:
+    """With zero-sum weights, strokes that all score alike do not move the mean by their sample mean; plain weights
+    do. With unequal scores, the centred step points from the worse strokes toward the better ones."""
+    search = _search(k=1)
+    rng = np.random.default_rng(5)
+    samples = np.array([search.sample(rng) for _ in range(10)])
+    behaviour = search.log_density(samples)
+    equal = np.full(10, 1.0)
+    plain = update_search(search, samples, equal, behaviour, weighting="softmax", adapt_step=False)
+    centred = update_search(search, samples, equal, behaviour, weighting="softmax", adapt_step=False, centred=True)
+    assert np.linalg.norm(plain.mean_shift) > 1e-3
+    np.testing.assert_allclose(centred.mean_shift, 0.0, atol=1e-12)
+    better = samples[:, 0] > search.mean[0]  # strokes with the face opened score 2, the others 0
+    rewards = np.where(better, 2.0, 0.0)
+    moved = update_search(search, samples, rewards, behaviour, weighting="rank", adapt_step=False, centred=True)
+    assert moved.mean_shift[0] > 0.0
+    assert moved.distribution.step == search.step
+
+
 def test_the_update_refuses_bad_input() -> None:
     search = _search()
     samples = np.zeros((3, search.dimension)) + search.mean
