@@ -157,6 +157,8 @@ class Variant:
     ``courtside.search.DEFAULT_WEIGHT_SCALE`` is the server's)."""
     adapt_step: bool = True
     """Search: whether σ adapts (CSA) or stays at 1."""
+    centred: bool = False
+    """Search: zero-sum recombination weights (``courtside.search.update_search``'s ``centred``)."""
 
 
 VARIANTS = {
@@ -203,6 +205,29 @@ VARIANTS = {
         weight_scale=1.0,
         adapt_step=False,
         reuse=1,
+    ),
+    "search-w1-rank-centred": Variant(
+        "search-w1-rank-centred",
+        1.0,
+        origin="ours",
+        gate="aim",
+        method="search",
+        weight_scale=1.0,
+        adapt_step=False,
+        reuse=1,
+        centred=True,
+    ),
+    "search-w1-softmax3-centred": Variant(
+        "search-w1-softmax3-centred",
+        3.0,
+        origin="ours",
+        gate="aim",
+        method="search",
+        weighting="softmax",
+        weight_scale=1.0,
+        adapt_step=False,
+        reuse=1,
+        centred=True,
     ),
     "search-rank-half": Variant(
         "search-rank-half", 1.0, origin="ours", gate="aim", method="search", weighting="rank", mean_rate=0.5
@@ -676,6 +701,7 @@ def run_search(
                 kl_bound=variant.kl_bound,
                 mean_rate=variant.mean_rate,
                 adapt_step=variant.adapt_step,
+                centred=variant.centred,
                 acceleration_limits=model.limits(ARM_JOINT_NAMES).acceleration,
                 targets=hit_configurations(reached[-MAX_CONDITIONING_TARGETS:]),
                 **limits,
