@@ -78,6 +78,7 @@ from courtside.refinement import (
 )
 from courtside.rubric import HIT_THRESHOLD, SCORES, SUCCESS_THRESHOLD
 from courtside.safety import check_primitive
+from courtside.search import DEFAULT_WEIGHT_SCALE
 from courtside.segment import SegmentationError
 
 OUT = Path(__file__).resolve().parent / "out" / "refinement_curve"
@@ -152,13 +153,17 @@ class Variant:
     mean_rate: float = 1.0
     speed_scale: float | None = None
     """Search: the initial standard deviation of the swing speed (``courtside.search.DEFAULT_AIM_SCALES`` if None)."""
-    weight_scale: float = 0.5
-    """Search: the initial standard deviation of each weight-space coordinate (0.5 in the first search, run 3;
-    ``courtside.search.DEFAULT_WEIGHT_SCALE`` is the server's)."""
+    weight_scale: float = DEFAULT_WEIGHT_SCALE
+    """Search: the initial standard deviation of each weight-space coordinate (the server's by default)."""
     adapt_step: bool = True
     """Search: whether σ adapts (CSA) or stays at 1."""
     centred: bool = False
     """Search: zero-sum recombination weights (``courtside.search.update_search``'s ``centred``)."""
+
+
+def _search(name: str, beta: float = 1.0, **settings: Any) -> Variant:
+    """One of our search variants (the aiming gate): ``name``, β (used by softmax weights) and its settings."""
+    return Variant(name, beta, origin="ours", gate="aim", method="search", **settings)
 
 
 VARIANTS = {
@@ -173,65 +178,32 @@ VARIANTS = {
     "ours-measured": Variant("ours-measured", 1.0, "n", "hold", "measured", "ours", "aim"),
     "b1-aim": Variant("b1-aim", 1.0, origin="ours", gate="aim"),
     "table2": Variant("table2", 1.0, "n", "empirical", "measured", "paper", "bands", "table2"),
-    "search-rank": Variant("search-rank", 1.0, origin="ours", gate="aim", method="search", weighting="rank"),
-    "search-reps": Variant("search-reps", 1.0, origin="ours", gate="aim", method="search", weighting="reps"),
-    "search-softmax": Variant("search-softmax", 3.0, origin="ours", gate="aim", method="search", weighting="softmax"),
-    "search-rank-1": Variant("search-rank-1", 1.0, origin="ours", gate="aim", method="search", reuse=1),
-    "search-rank-wide": Variant("search-rank-wide", 1.0, origin="ours", gate="aim", method="search", speed_scale=0.1),
-    "search-rank-wide-1": Variant(
-        "search-rank-wide-1", 1.0, origin="ours", gate="aim", method="search", speed_scale=0.1, reuse=1
-    ),
-    "search-w1": Variant("search-w1", 1.0, origin="ours", gate="aim", method="search", weight_scale=1.0),
-    "search-w1-fixed": Variant(
-        "search-w1-fixed", 1.0, origin="ours", gate="aim", method="search", weight_scale=1.0, adapt_step=False
-    ),
-    "search-w1-fixed-1": Variant(
-        "search-w1-fixed-1",
-        1.0,
-        origin="ours",
-        gate="aim",
-        method="search",
-        weight_scale=1.0,
-        adapt_step=False,
-        reuse=1,
-    ),
-    "search-w1-softmax": Variant(
-        "search-w1-softmax",
-        1.0,
-        origin="ours",
-        gate="aim",
-        method="search",
-        weighting="softmax",
-        weight_scale=1.0,
-        adapt_step=False,
-        reuse=1,
-    ),
-    "search-w1-rank-centred": Variant(
-        "search-w1-rank-centred",
-        1.0,
-        origin="ours",
-        gate="aim",
-        method="search",
-        weight_scale=1.0,
-        adapt_step=False,
-        reuse=1,
-        centred=True,
-    ),
-    "search-w1-softmax3-centred": Variant(
-        "search-w1-softmax3-centred",
-        3.0,
-        origin="ours",
-        gate="aim",
-        method="search",
-        weighting="softmax",
-        weight_scale=1.0,
-        adapt_step=False,
-        reuse=1,
-        centred=True,
-    ),
-    "search-rank-half": Variant(
-        "search-rank-half", 1.0, origin="ours", gate="aim", method="search", weighting="rank", mean_rate=0.5
-    ),
+    **{
+        variant.name: variant
+        for variant in (
+            _search("search-rank", weighting="rank"),
+            _search("search-reps", weighting="reps"),
+            _search("search-softmax", 3.0, weighting="softmax"),
+            _search("search-rank-1", reuse=1),
+            _search("search-rank-wide", speed_scale=0.1),
+            _search("search-rank-wide-1", speed_scale=0.1, reuse=1),
+            _search("search-w1", weight_scale=1.0),
+            _search("search-w1-fixed", weight_scale=1.0, adapt_step=False),
+            _search("search-w1-fixed-1", weight_scale=1.0, adapt_step=False, reuse=1),
+            _search("search-w1-softmax", weighting="softmax", weight_scale=1.0, adapt_step=False, reuse=1),
+            _search("search-w1-rank-centred", weight_scale=1.0, adapt_step=False, reuse=1, centred=True),
+            _search(
+                "search-w1-softmax3-centred",
+                3.0,
+                weighting="softmax",
+                weight_scale=1.0,
+                adapt_step=False,
+                reuse=1,
+                centred=True,
+            ),
+            _search("search-rank-half", weighting="rank", mean_rate=0.5),
+        )
+    },
 }
 """``ours-weights`` is what the server's refinement job does by default (β = 1, N_eff = N, prior ``hold``, strokes
 from their recorded exploration, the aiming gate); ``ours-measured`` the same from the measured strokes."""

@@ -15,6 +15,7 @@ The ProMP library keeps its own checks, whose exact messages its documents and t
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -32,6 +33,14 @@ def _real(value: object) -> float | None:
         return float(value)
     except OverflowError:  # an int beyond the float range
         return None
+
+
+def _number(value: object, name: str, rule: str, holds: Callable[[float], bool]) -> float:
+    """``value`` as a finite float for which ``holds`` is true, else ValueError "{name} must be a {rule} number"."""
+    number = _real(value)
+    if number is None or not (math.isfinite(number) and holds(number)):
+        raise ValueError(f"{name} must be a {rule} number, got {value!r}")
+    return number
 
 
 def finite(value: object, name: str) -> float:
@@ -54,10 +63,7 @@ def finite(value: object, name: str) -> float:
     ValueError
         ``"{name} must be a finite number, got {value!r}"`` for NaN, ±inf or anything that is not a real number.
     """
-    number = _real(value)
-    if number is None or not math.isfinite(number):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    return number
+    return _number(value, name, "finite", lambda number: True)
 
 
 def positive(value: object, name: str) -> float:
@@ -81,10 +87,7 @@ def positive(value: object, name: str) -> float:
         ``"{name} must be a positive number, got {value!r}"`` for zero, a negative number, NaN, ±inf or anything
         that is not a real number.
     """
-    number = _real(value)
-    if number is None or not (math.isfinite(number) and number > 0.0):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    return number
+    return _number(value, name, "positive", lambda number: number > 0.0)
 
 
 def non_negative(value: object, name: str) -> float:
@@ -108,10 +111,7 @@ def non_negative(value: object, name: str) -> float:
         ``"{name} must be a non-negative number, got {value!r}"`` for a negative number, NaN, ±inf or anything that
         is not a real number.
     """
-    number = _real(value)
-    if number is None or not (math.isfinite(number) and number >= 0.0):
-        raise ValueError(f"{name} must be a non-negative number, got {value!r}")
-    return number
+    return _number(value, name, "non-negative", lambda number: number >= 0.0)
 
 
 def finite_array(
